@@ -1,0 +1,3 @@
+from spinemotion.cli import main
+
+main()
