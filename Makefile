@@ -25,7 +25,7 @@ lint: $(STAMP)
 
 # Regenerates the committed protobuf code; tests/test_msgs.py fails while it is stale.
 proto: $(STAMP)
-	$(PY) -m spinemotion.msgs.generate
+	$(PY) -m spinemotion.protogen
 
 clean:
 	rm -rf $(VENV) build *.egg-info

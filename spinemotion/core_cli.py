@@ -1,0 +1,109 @@
+"""Core commands: up, node, record, replay, config, bench bus."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from pathlib import Path
+
+import typer
+
+from spinemotion.config import RigConfig, dump_config, load_config
+
+log = logging.getLogger("spinemotion")
+
+ConfigOption = typer.Option(None, "--config", "-c", help="Rig config YAML (default: the mock rig).")
+
+
+def config_or_default(path: Path | None) -> RigConfig:
+    if path is None:
+        from spinemotion.cli import default_config_path
+
+        path = default_config_path()
+    return load_config(path)
+
+
+def _wait_for_interrupt(duration_s: float | None) -> threading.Event:
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop.wait(duration_s)
+    return stop
+
+
+def register(groups) -> None:
+    app = groups.root
+
+    @app.command()
+    def up(
+        config: Path = typer.Argument(..., help="Rig config YAML listing the nodes to start."),
+        only: list[str] = typer.Option(None, "--only", help="Start just these nodes."),
+        log_dir: Path = typer.Option(None, "--log-dir", help="Write each node's log to DIR/NAME.log."),
+    ) -> None:
+        """Start the node graph of a config as processes; Ctrl-C stops them all."""
+        from spinemotion.launch import Launcher
+
+        launcher = Launcher(load_config(config), config, only=only or None, log_dir=log_dir)
+        launcher.run_forever()
+
+    @app.command()
+    def node(
+        name: str = typer.Argument(..., help="Node name, e.g. robot, us, tracker, ft, mock_kuka."),
+        config: Path = ConfigOption,
+    ) -> None:
+        """Run one node in this process until Ctrl-C."""
+        from spinemotion.node import run_node
+
+        run_node(name, config_or_default(config))
+
+    @app.command()
+    def record(
+        out: Path = typer.Argument(..., help="MCAP file to write."),
+        keys: str = typer.Option(None, "--keys", help="Key expression (default: everything of the rig)."),
+        duration: float = typer.Option(None, "--duration", help="Stop after this many seconds."),
+        config: Path = ConfigOption,
+    ) -> None:
+        """Record bus traffic to MCAP, every channel with its protobuf schema."""
+        from spinemotion.bus import Bus
+        from spinemotion.recording import Recorder
+
+        rig = config_or_default(config)
+        with Bus.from_config(rig, "recorder") as bus:
+            recorder = Recorder(bus, out, keys)
+            log.info("recording %s to %s (Ctrl-C to stop)", recorder.key_expr, out)
+            _wait_for_interrupt(duration)
+            recorder.close()
+        log.info("%d messages recorded, %d dropped", recorder.messages, recorder.dropped)
+
+    @app.command()
+    def replay(
+        recording: Path = typer.Argument(..., help="MCAP file to republish."),
+        rate: float = typer.Option(1.0, "--rate", help="Playback speed factor."),
+        config: Path = ConfigOption,
+    ) -> None:
+        """Republish a recording on the bus with its original timing."""
+        from spinemotion.bus import Bus
+        from spinemotion.recording import replay as replay_recording
+
+        with Bus.from_config(config_or_default(config), "replay") as bus:
+            time.sleep(0.5)  # let subscribers link before the first message
+            sent = replay_recording(bus, recording, rate)
+        log.info("replayed %d messages from %s", sent, recording)
+
+    @app.command("config")
+    def config_check(config: Path = typer.Argument(None, help="Rig config YAML to check.")) -> None:
+        """Validate a rig config and print it as it will be used (defaults filled in)."""
+        typer.echo(dump_config(config_or_default(config)), nl=False)
+
+    @groups.bench.command("bus")
+    def bench_bus(
+        json_out: Path = typer.Option(None, "--json", help="Also write the result here."),
+        duration: float = typer.Option(10.0, "--duration", help="Seconds of 60 Hz images + 1 kHz states."),
+    ) -> None:
+        """Latency and throughput of the bus between two processes on loopback."""
+        from spinemotion import bench_bus as bench
+        from spinemotion.benchio import emit
+
+        emit({"bench": "bus", **bench.run(duration_s=duration)}, json_out)

@@ -1,0 +1,81 @@
+"""Protobuf messages of every stream (generated code committed; `make proto` regenerates it).
+
+`MESSAGE_TYPES` maps a full protobuf name ("spinemotion.msgs.RobotState", "foxglove.RawImage") to
+its class, so that a recorder or monitor can decode any payload whose schema name it is told.
+"""
+
+from __future__ import annotations
+
+from google.protobuf.message import Message
+
+from spinemotion.msgs.common_pb2 import Pose, Quaternion, Vector3
+from spinemotion.msgs.devices_pb2 import BoneMask, ToolPose, ToolStatus, TrackerTools, UsFrame, Wrench
+from spinemotion.msgs.fusion_pb2 import BendState, ScanState, VertebraPose, VertebraPoses
+from spinemotion.msgs.node_pb2 import NodeHealth
+from spinemotion.msgs.robot_pb2 import (
+    CommandReply,
+    FriQuality,
+    FriSessionState,
+    JointTarget,
+    MoveToRequest,
+    RobotState,
+    SimpleRequest,
+    SweepRequest,
+)
+from spinemotion.msgs.sim_pb2 import SimBendRequest, SimPhantomState, SimProbeState
+
+__all__ = [
+    "MESSAGE_TYPES",
+    "BendState",
+    "BoneMask",
+    "CommandReply",
+    "FriQuality",
+    "FriSessionState",
+    "JointTarget",
+    "MoveToRequest",
+    "NodeHealth",
+    "Pose",
+    "Quaternion",
+    "RobotState",
+    "ScanState",
+    "SimBendRequest",
+    "SimPhantomState",
+    "SimProbeState",
+    "SimpleRequest",
+    "SweepRequest",
+    "ToolPose",
+    "ToolStatus",
+    "TrackerTools",
+    "UsFrame",
+    "Vector3",
+    "VertebraPose",
+    "VertebraPoses",
+    "Wrench",
+    "message_type",
+]
+
+
+def _foxglove_types() -> dict[str, type[Message]]:
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    return {cls.DESCRIPTOR.full_name: cls for cls in (RawImage, FrameTransforms, PointCloud, SceneUpdate)}
+
+
+_OWN = (
+    RobotState, MoveToRequest, SweepRequest, SimpleRequest, CommandReply, JointTarget,
+    Wrench, TrackerTools, UsFrame, BoneMask, BendState, VertebraPoses, ScanState, NodeHealth,
+    SimProbeState, SimPhantomState, SimBendRequest,
+)
+MESSAGE_TYPES: dict[str, type[Message]] = {cls.DESCRIPTOR.full_name: cls for cls in _OWN}
+MESSAGE_TYPES.update(_foxglove_types())
+
+
+def message_type(full_name: str) -> type[Message]:
+    """The message class of a full protobuf name; KeyError names the unknown schema."""
+    try:
+        return MESSAGE_TYPES[full_name]
+    except KeyError:
+        raise KeyError(f"unknown message schema {full_name!r}") from None

@@ -1,0 +1,88 @@
+"""What every node process shares: its bus, its health stream and a clean stop on SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import logging
+import os
+import resource
+import signal
+import threading
+import time
+from collections.abc import Callable
+
+from spinemotion.bus import Bus
+from spinemotion.config import RigConfig
+from spinemotion.msgs import NodeHealth
+from spinemotion.nodes import node_entry
+
+log = logging.getLogger(__name__)
+
+HEALTH_PERIOD_S = 1.0
+
+
+def rss_bytes() -> int:
+    """Resident memory of this process (Linux /proc; falls back to the peak from getrusage)."""
+    try:
+        with open("/proc/self/statm") as statm:
+            return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+class NodeRuntime:
+    """A node's bus plus a health publisher thread; `status`/`message` and `counters` feed it."""
+
+    def __init__(self, config: RigConfig, name: str, counters: Callable[[], dict[str, int]] | None = None):
+        self.config = config
+        self.name = name
+        self.status = "starting"
+        self.message = ""
+        self._extra_counters = counters
+        self._started = time.monotonic()
+        self._stop = threading.Event()
+        self.bus = Bus.from_config(config, name)
+        self._health = self.bus.publisher("health", NodeHealth)
+        self._thread = threading.Thread(target=self._publish_health, name=f"{name}-health", daemon=True)
+        self._thread.start()
+
+    def _publish_health(self) -> None:
+        while not self._stop.wait(HEALTH_PERIOD_S):
+            self.publish_health()
+
+    def publish_health(self) -> None:
+        counters = self.bus.counters.as_dict()
+        if self._extra_counters is not None:
+            counters.update(self._extra_counters())
+        self._health.put(NodeHealth(
+            stamp_ns=time.time_ns(), node=self.name, pid=os.getpid(), status=self.status,
+            message=self.message, uptime_s=time.monotonic() - self._started, rss_bytes=rss_bytes(),
+            counters={k: int(v) for k, v in counters.items()},
+        ))
+
+    def close(self) -> None:
+        self.status = "stopping"
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.bus.close()
+
+    def __enter__(self) -> NodeRuntime:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def run_node(name: str, config: RigConfig) -> None:
+    """Runs one node in this process until SIGINT or SIGTERM."""
+    entry = node_entry(name)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("%s: %s, stopping", name, signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    log.info("%s: starting (rig %s, pid %d)", name, config.rig, os.getpid())
+    entry(config, name, stop)
+    log.info("%s: stopped", name)

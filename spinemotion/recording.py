@@ -1,0 +1,210 @@
+"""MCAP recording and replay of the bus.
+
+The recorder stores every sample's payload bytes exactly as they were published, on a channel named
+by its key, with the protobuf schema (a FileDescriptorSet) named by the sample's encoding, so a
+recording opens in Foxglove and in the `mcap` reader. Writing happens in its own thread: a slow disk
+never stalls Zenoh's callbacks. Chunks are zstd-compressed; a recorder killed mid-session loses at
+most the chunk it was filling.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from google.protobuf import descriptor_pb2
+from google.protobuf.descriptor import FileDescriptor
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from spinemotion.bus import Bus, RawSample
+from spinemotion.config import RigConfig
+from spinemotion.errors import SpinemotionError
+from spinemotion.msgs import MESSAGE_TYPES
+
+log = logging.getLogger(__name__)
+
+CHUNK_SIZE = 1024 * 1024
+
+
+class RecordingError(SpinemotionError):
+    """A recording cannot be written or read (path, disk, corrupt file)."""
+
+
+def file_descriptor_set(full_name: str) -> bytes:
+    """The FileDescriptorSet of a message and every file it imports, as MCAP's protobuf profile wants."""
+    msg_type = MESSAGE_TYPES[full_name]
+    fds = descriptor_pb2.FileDescriptorSet()
+    seen: set[str] = set()
+
+    def add(fd: FileDescriptor) -> None:
+        if fd.name in seen:
+            return
+        seen.add(fd.name)
+        for dep in fd.dependencies:
+            add(dep)
+        proto = fds.file.add()
+        fd.CopyToProto(proto)
+
+    add(msg_type.DESCRIPTOR.file)
+    return fds.SerializeToString()
+
+
+class McapSink:
+    """Writes raw samples to one MCAP file; registers each schema and channel on first sight."""
+
+    def __init__(self, path: Path, chunk_size: int = CHUNK_SIZE) -> None:
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.path, "wb")  # noqa: SIM115  (closed in close())
+        except OSError as err:
+            raise RecordingError(f"{self.path}: cannot open for recording: {err.strerror or err}") from err
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile="protobuf", library="spinemotion")
+        self._schemas: dict[str | None, int] = {}
+        self._channels: dict[str, int] = {}
+        self.messages = 0
+        self.unknown_schemas: set[str] = set()
+
+    def _schema_id(self, schema: str | None) -> int:
+        if schema not in self._schemas:
+            if schema in MESSAGE_TYPES:
+                self._schemas[schema] = self._writer.register_schema(
+                    name=schema, encoding="protobuf", data=file_descriptor_set(schema)
+                )
+            else:
+                if schema is not None:
+                    self.unknown_schemas.add(schema)
+                    log.warning("recording %s payloads without a schema (unknown message type)", schema)
+                self._schemas[schema] = 0
+        return self._schemas[schema]
+
+    def write(self, sample: RawSample, publish_ns: int | None = None) -> None:
+        channel_id = self._channels.get(sample.key)
+        if channel_id is None:
+            schema_id = self._schema_id(sample.schema)
+            channel_id = self._writer.register_channel(
+                topic=sample.key, message_encoding="protobuf" if schema_id else "", schema_id=schema_id
+            )
+            self._channels[sample.key] = channel_id
+        self._writer.add_message(
+            channel_id=channel_id, log_time=sample.received_ns,
+            publish_time=publish_ns or sample.received_ns, data=sample.payload, sequence=self.messages,
+        )
+        self.messages += 1
+
+    def close(self) -> None:
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+
+
+class Recorder:
+    """Subscribes to a key expression and records it in a writer thread until `close()`."""
+
+    def __init__(self, bus: Bus, path: Path, key_expr: str | None = None, max_queue: int = 10000) -> None:
+        self.sink = McapSink(path)
+        self.key_expr = key_expr or bus.keys.all()
+        self.dropped = 0
+        self.write_errors = 0
+        self._queue: queue.Queue[RawSample | None] = queue.Queue(maxsize=max_queue)
+        self._thread = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
+        self._thread.start()
+        self._sub = bus.subscribe_raw(self.key_expr, self._enqueue)
+
+    def _enqueue(self, sample: RawSample) -> None:
+        try:
+            self._queue.put_nowait(sample)
+        except queue.Full:
+            self.dropped += 1
+
+    def _drain(self) -> None:
+        while (sample := self._queue.get()) is not None:
+            try:
+                self.sink.write(sample)
+            except (OSError, ValueError) as err:
+                self.write_errors += 1
+                if self.write_errors == 1:
+                    log.error("%s: cannot write to the recording: %s", self.sink.path, err)
+
+    @property
+    def messages(self) -> int:
+        return self.sink.messages
+
+    def close(self) -> None:
+        self._sub.undeclare()  # type: ignore[attr-defined]
+        self._queue.put(None)
+        self._thread.join(timeout=10.0)
+        self.sink.close()
+
+
+@dataclass
+class RecordedMessage:
+    topic: str
+    schema: str | None
+    log_time_ns: int
+    publish_time_ns: int
+    data: bytes
+
+
+def read_recording(path: Path) -> Iterator[RecordedMessage]:
+    """Every message of an MCAP file in log-time order."""
+    try:
+        stream = open(path, "rb")  # noqa: SIM115  (closed below)
+    except OSError as err:
+        raise RecordingError(f"{path}: cannot open recording: {err.strerror or err}") from err
+    with stream:
+        try:
+            for schema, channel, message in make_reader(stream).iter_messages(log_time_order=True):
+                yield RecordedMessage(
+                    topic=channel.topic, schema=schema.name if schema else None,
+                    log_time_ns=message.log_time, publish_time_ns=message.publish_time, data=message.data,
+                )
+        except Exception as err:  # the mcap reader raises several types for a damaged file
+            if isinstance(err, RecordingError):
+                raise
+            raise RecordingError(f"{path}: cannot read recording: {type(err).__name__}: {err}") from err
+
+
+def replay(bus: Bus, path: Path, rate: float = 1.0, stop: threading.Event | None = None) -> int:
+    """Republishes a recording with its original timing (scaled by `rate`); returns messages sent."""
+    if rate <= 0:
+        raise ValueError("replay rate must be positive")
+    sent = 0
+    start_wall = time.monotonic()
+    first_log: int | None = None
+    for msg in read_recording(path):
+        if stop is not None and stop.is_set():
+            break
+        if first_log is None:
+            first_log = msg.log_time_ns
+        due = start_wall + (msg.log_time_ns - first_log) / 1e9 / rate
+        delay = due - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        bus.put_raw(msg.topic, msg.data, msg.schema)
+        sent += 1
+    return sent
+
+
+def run_node(config: RigConfig, name: str, stop: threading.Event) -> None:
+    """The recorder as a node of the graph: args `out` (path) and `keys` (key expression)."""
+    from spinemotion.node import NodeRuntime
+
+    args = config.node(name).args if any(n.name == name for n in config.nodes) else {}
+    out = Path(args.get("out", "runs/session.mcap"))
+    with NodeRuntime(config, name) as runtime:
+        recorder = Recorder(runtime.bus, out, args.get("keys"))
+        runtime.status = "ok"
+        try:
+            stop.wait()
+        finally:
+            recorder.close()
+            log.info("%s: %d messages in %s", name, recorder.messages, out)
