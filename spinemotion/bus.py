@@ -363,7 +363,10 @@ class Bus:
         )
         for reply in replies:
             if reply.ok is None:
-                raise BusError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+                text = reply.err.payload.to_bytes().decode(errors="replace")
+                if text == "Timeout":  # Zenoh's own error reply when the query's time is up
+                    raise DeviceTimeoutError(f"{key}: no reply within {timeout_s} s")
+                raise BusError(f"{key}: {text}")
             msg = reply_type()
             try:
                 msg.ParseFromString(reply.ok.payload.to_bytes())

@@ -72,7 +72,7 @@ def register(groups) -> None:
         rig = config_or_default(config)
         with Bus.from_config(rig, "recorder") as bus:
             recorder = Recorder(bus, out, keys)
-            log.info("recording %s to %s (Ctrl-C to stop)", recorder.key_expr, out)
+            log.info("recording %s to %s (Ctrl-C to stop)", recorder.key_expr, recorder.sink.path)
             _wait_for_interrupt(duration)
             recorder.close()
         log.info("%d messages recorded, %d dropped", recorder.messages, recorder.dropped)

@@ -55,14 +55,28 @@ def file_descriptor_set(full_name: str) -> bytes:
     return fds.SerializeToString()
 
 
+def unused_path(path: Path) -> Path:
+    """`path`, or `stem-1.mcap`, `stem-2.mcap`… when it exists: a recording is never overwritten."""
+    path = Path(path)
+    candidate, n = path, 0
+    while candidate.exists():
+        n += 1
+        candidate = path.with_name(f"{path.stem}-{n}{path.suffix}")
+    return candidate
+
+
 class McapSink:
-    """Writes raw samples to one MCAP file; registers each schema and channel on first sight."""
+    """Writes raw samples to one MCAP file; registers each schema and channel on first sight.
+
+    An existing file is never overwritten (a restarted recorder must not lose the first part of a
+    session): the sink then writes to the next unused name, and `path` says which.
+    """
 
     def __init__(self, path: Path, chunk_size: int = CHUNK_SIZE) -> None:
-        self.path = Path(path)
+        self.path = unused_path(path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "wb")  # noqa: SIM115  (closed in close())
+            self._file = open(self.path, "xb")  # noqa: SIM115  (closed in close())
         except OSError as err:
             raise RecordingError(f"{self.path}: cannot open for recording: {err.strerror or err}") from err
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
@@ -207,4 +221,4 @@ def run_node(config: RigConfig, name: str, stop: threading.Event) -> None:
             stop.wait()
         finally:
             recorder.close()
-            log.info("%s: %d messages in %s", name, recorder.messages, out)
+            log.info("%s: %d messages in %s", name, recorder.messages, recorder.sink.path)

@@ -1,0 +1,68 @@
+"""`spinemotion up`: node processes start, report health, come back after SIGKILL, stop on Ctrl-C."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import yaml
+
+from spinemotion.bus import Bus
+from spinemotion.msgs import NodeHealth, ScanState
+from spinemotion.recording import read_recording
+
+
+def test_up_runs_the_graph_restarts_a_killed_node_and_stops_cleanly(rig_config, tmp_path):
+    out = tmp_path / "session.mcap"
+    config_path = tmp_path / "rig.yaml"
+    config_path.write_text(yaml.safe_dump({
+        "rig": rig_config.rig,
+        "zenoh": {"hub": rig_config.zenoh.hub},
+        "nodes": [{"name": "recorder", "restart": "on-failure",
+                   "args": {"out": str(out), "keys": f"spinemotion/{rig_config.rig}/scan/**"}}],
+    }))
+    up = subprocess.Popen([sys.executable, "-m", "spinemotion", "up", str(config_path)],
+                          stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(1.0)  # the launcher binds the hub first
+        with Bus.from_config(rig_config, "probe") as bus:
+            health = bus.subscriber("recorder/health", NodeHealth)
+            bus.wait_for_nodes({"recorder", "launcher"}, timeout_s=30)
+            first = health.get(timeout_s=10)
+            assert first.node == "recorder" and first.status == "ok" and first.rss_bytes > 0
+
+            os.kill(first.pid, signal.SIGKILL)  # a node dies; the launcher brings it back
+            deadline = time.monotonic() + 30
+            second = first
+            while second.pid == first.pid and time.monotonic() < deadline:
+                second = health.get(timeout_s=30)
+            assert second.pid != first.pid
+
+            pub = bus.publisher("state", ScanState, node="scan")
+            time.sleep(1.0)
+            for i in range(5):
+                pub.put(ScanState(stamp_ns=time.time_ns(), step=f"step{i}"))
+            time.sleep(0.5)
+        up.send_signal(signal.SIGINT)
+        _, stderr = up.communicate(timeout=30)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    assert up.returncode == 0, stderr
+    assert "restarting" in stderr
+    assert out.exists(), "the first recorder's file is kept"
+    restarted = out.with_name("session-1.mcap")  # the restarted recorder never overwrites it
+    steps = [ScanState.FromString(m.data).step for m in read_recording(restarted)]
+    assert steps == [f"step{i}" for i in range(5)]
+
+
+def test_up_refuses_an_unknown_node_before_starting_anything(tmp_path):
+    config_path = tmp_path / "rig.yaml"
+    config_path.write_text("nodes:\n  - name: no_such_node\n")
+    result = subprocess.run([sys.executable, "-m", "spinemotion", "up", str(config_path)],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert "unknown node 'no_such_node'" in result.stderr
