@@ -84,12 +84,16 @@ def register(groups) -> None:
         config: Path = ConfigOption,
     ) -> None:
         """Republish a recording on the bus with its original timing."""
+        from rich.progress import Progress
+
         from spinemotion.bus import Bus
+        from spinemotion.recording import message_count
         from spinemotion.recording import replay as replay_recording
 
-        with Bus.from_config(config_or_default(config), "replay") as bus:
+        with Bus.from_config(config_or_default(config), "replay") as bus, Progress(transient=True) as bar:
+            task = bar.add_task(f"replaying {recording.name}", total=message_count(recording))
             time.sleep(0.5)  # let subscribers link before the first message
-            sent = replay_recording(bus, recording, rate)
+            sent = replay_recording(bus, recording, rate, on_message=lambda _msg: bar.advance(task))
         log.info("replayed %d messages from %s", sent, recording)
 
     @app.command("config")

@@ -13,23 +13,26 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import FileDescriptor
+from google.protobuf.message import DecodeError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from spinemotion.bus import Bus, RawSample
 from spinemotion.config import RigConfig
-from spinemotion.errors import SpinemotionError
+from spinemotion.errors import BusError, SpinemotionError
+from spinemotion.foxglove_view import companion
 from spinemotion.msgs import MESSAGE_TYPES
 
 log = logging.getLogger(__name__)
 
 CHUNK_SIZE = 1024 * 1024
+FOXGLOVE_TOPIC = "/foxglove"
 
 
 class RecordingError(SpinemotionError):
@@ -121,13 +124,22 @@ class McapSink:
 
 
 class Recorder:
-    """Subscribes to a key expression and records it in a writer thread until `close()`."""
+    """Subscribes to a key expression and records it in a writer thread until `close()`.
 
-    def __init__(self, bus: Bus, path: Path, key_expr: str | None = None, max_queue: int = 10000) -> None:
+    With `foxglove=True`, streams that have a Foxglove view (images, transforms) also get a companion
+    channel `/foxglove/<node>/<stream>` in Foxglove's own schema, so the file shows images and a 3D
+    scene in Foxglove; replay skips those channels.
+    """
+
+    def __init__(self, bus: Bus, path: Path, key_expr: str | None = None, max_queue: int = 10000,
+                 foxglove: bool = True) -> None:
         self.sink = McapSink(path)
         self.key_expr = key_expr or bus.keys.all()
+        self.foxglove = foxglove
         self.dropped = 0
         self.write_errors = 0
+        self.view_errors = 0
+        self._keys = bus.keys
         self._queue: queue.Queue[RawSample | None] = queue.Queue(maxsize=max_queue)
         self._thread = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
         self._thread.start()
@@ -143,10 +155,24 @@ class Recorder:
         while (sample := self._queue.get()) is not None:
             try:
                 self.sink.write(sample)
+                if self.foxglove:
+                    self._write_view(sample)
             except (OSError, ValueError) as err:
                 self.write_errors += 1
                 if self.write_errors == 1:
                     log.error("%s: cannot write to the recording: %s", self.sink.path, err)
+
+    def _write_view(self, sample: RawSample) -> None:
+        try:
+            parsed = self._keys.parse(sample.key)
+            stream = f"{parsed.node}/{parsed.stream}"
+            view = companion(stream, sample.payload)
+        except (BusError, DecodeError):
+            self.view_errors += 1
+            return
+        if view is not None:
+            self.sink.write(RawSample(f"{FOXGLOVE_TOPIC}/{stream}", view.SerializeToString(),
+                                      view.DESCRIPTOR.full_name, sample.received_ns))
 
     @property
     def messages(self) -> int:
@@ -187,7 +213,18 @@ def read_recording(path: Path) -> Iterator[RecordedMessage]:
             raise RecordingError(f"{path}: cannot read recording: {type(err).__name__}: {err}") from err
 
 
-def replay(bus: Bus, path: Path, rate: float = 1.0, stop: threading.Event | None = None) -> int:
+def message_count(path: Path) -> int | None:
+    """Messages in a recording, from its summary (None when it has none, e.g. after a crash)."""
+    try:
+        with open(path, "rb") as stream:
+            summary = make_reader(stream).get_summary()
+    except Exception:  # no summary or a damaged file: the caller reads the messages instead
+        return None
+    return summary.statistics.message_count if summary and summary.statistics else None
+
+
+def replay(bus: Bus, path: Path, rate: float = 1.0, stop: threading.Event | None = None,
+           on_message: Callable[[RecordedMessage], None] | None = None) -> int:
     """Republishes a recording with its original timing (scaled by `rate`); returns messages sent."""
     if rate <= 0:
         raise ValueError("replay rate must be positive")
@@ -197,6 +234,8 @@ def replay(bus: Bus, path: Path, rate: float = 1.0, stop: threading.Event | None
     for msg in read_recording(path):
         if stop is not None and stop.is_set():
             break
+        if msg.topic.startswith(FOXGLOVE_TOPIC):
+            continue  # views of other channels, not bus traffic
         if first_log is None:
             first_log = msg.log_time_ns
         due = start_wall + (msg.log_time_ns - first_log) / 1e9 / rate
@@ -205,6 +244,8 @@ def replay(bus: Bus, path: Path, rate: float = 1.0, stop: threading.Event | None
             time.sleep(delay)
         bus.put_raw(msg.topic, msg.data, msg.schema)
         sent += 1
+        if on_message is not None:
+            on_message(msg)
     return sent
 
 

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -46,12 +47,13 @@ def test_recording_round_trips_byte_identical_payloads_with_schemas(rig_config, 
         time.sleep(0.3)
         sent = _publish_some(src)
         recorder.close()
-    assert recorder.messages == 90 and recorder.dropped == 0
+    # 90 bus messages, plus a Foxglove view of each frame (RawImage) and robot state (FrameTransforms)
+    assert recorder.messages == 150 and recorder.dropped == 0 and recorder.view_errors == 0
 
     with open(out, "rb") as stream:
         reader = make_reader(stream, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
-        assert summary is not None and summary.statistics.message_count == 90
+        assert summary is not None and summary.statistics.message_count == 150
         assert summary.chunk_indexes, "the file is chunked"
         assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
         by_topic: dict[str, list[bytes]] = {}
@@ -61,6 +63,10 @@ def test_recording_round_trips_byte_identical_payloads_with_schemas(rig_config, 
             assert type(decoded).DESCRIPTOR.full_name == schema.name
     for stream, payloads in sent.items():
         assert by_topic[f"spinemotion/{rig_config.rig}/{stream}"] == payloads
+    images = [RawImage.FromString(d) for d in by_topic["/foxglove/us/frame"]]
+    assert len(images) == 30 and images[0].encoding == "mono8"
+    assert images[5].data == UsFrame.FromString(sent["us/frame"][5]).data
+    assert len(by_topic["/foxglove/robot/state"]) == 30
 
 
 def test_replay_republishes_with_the_original_timing(rig_config, tmp_path):
