@@ -70,8 +70,8 @@ def build_app() -> typer.Typer:
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as err:
-            if err.name == module_name:
-                continue
+            if err.name and (module_name == err.name or module_name.startswith(err.name + ".")):
+                continue  # that layer has no commands (yet)
             raise
         module.register(groups)
 
