@@ -315,8 +315,12 @@ class Bus:
                 query.reply_err(f"{key}: busy, {pending.qsize()} commands waiting")
 
         def work() -> None:
-            while (query := pending.get()) is not None:
+            while True:
+                query = pending.get()
+                if query is None:
+                    return
                 self._answer(key, query, request_type, reply_type, handler)
+                del query  # dropping the Query is what sends Zenoh's final reply to the caller
 
         for i in range(workers):
             thread = threading.Thread(target=work, name=f"cmd-{verb}-{i}", daemon=True)
@@ -358,8 +362,9 @@ class Bus:
         Raises DeviceTimeoutError when no node answers in time and BusError for an error reply.
         """
         key = self.keys.command_key(node, verb)
-        replies = self.session.get(
-            key, payload=request.SerializeToString(), encoding=encoding_for(type(request)), timeout=timeout_s
+        replies = self.session.get(  # no consolidation: hand over the first reply as it arrives
+            key, payload=request.SerializeToString(), encoding=encoding_for(type(request)), timeout=timeout_s,
+            consolidation=zenoh.ConsolidationMode.NONE,
         )
         for reply in replies:
             if reply.ok is None:
