@@ -162,6 +162,27 @@ class SafetyLimits(Section):
     fri_timeout_s: float = Field(0.1, gt=0)                  # silence that counts as a lost link
 
 
+class PerceptionConfig(Section):
+    """Bone segmentation, compounding and L1 flow tracking (the perception node).
+
+    Model paths of None use the models committed in perception/models/. `raft_model` may name any
+    RAFT ONNX with the same inputs and output (see perception/models/raft/MODEL_CARD.md).
+    """
+
+    segmenter: Literal["unet", "classical"] = "unet"
+    unet_model: Path | None = None
+    bone_threshold: float = Field(0.5, gt=0, lt=1)
+    flow: Literal["raft", "dis"] = "raft"
+    raft_model: Path | None = None
+    track_level: str = "L1"                    # the vertebra the probe holds during live tracking
+    voxel_size: float = Field(0.5e-3, gt=0)    # m, compounded volume
+    compounding: Literal["mean", "max"] = "max"
+    fill_holes: bool = True
+    outlier_neighbours: int = Field(8, ge=1)   # statistical outlier removal: k nearest points
+    outlier_std: float = Field(2.5, gt=0)      # drop points farther than mean + n std
+    threads: int = Field(1, ge=1, le=16)       # ONNX Runtime intra-op threads
+
+
 class RigConfig(Section):
     """A whole rig: which nodes run, where each device is, calibration, scan and safety."""
 
@@ -176,6 +197,7 @@ class RigConfig(Section):
     phantom: PhantomConfig = Field(default_factory=PhantomConfig)
     scan: ScanConfig = Field(default_factory=ScanConfig)
     safety: SafetyLimits = Field(default_factory=SafetyLimits)
+    perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
     source: Path | None = Field(None, exclude=True)          # the file it was read from
 
     @field_validator("rig")
@@ -223,7 +245,7 @@ def load_config(path: str | Path | None = None) -> RigConfig:
 
 def _resolve_paths(config: RigConfig, base: Path) -> None:
     """Relative file paths in a config are relative to the config file's folder."""
-    for section in (config.calibration, config.zenoh):
+    for section in (config.calibration, config.zenoh, config.perception):
         for name, value in section:
             if isinstance(value, Path) and not value.is_absolute():
                 setattr(section, name, (base / value).resolve())

@@ -101,6 +101,37 @@ def register(groups) -> None:
         """Validate a rig config and print it as it will be used (defaults filled in)."""
         typer.echo(dump_config(config_or_default(config)), nl=False)
 
+    @app.command()
+    def monitor(
+        config: Path = ConfigOption,
+        zenoh: Path = typer.Option(None, "--zenoh", help="Zenoh JSON5 config (remote monitoring)."),
+        duration: float = typer.Option(None, "--duration", help="Stop after this many seconds."),
+        refresh_hz: float = typer.Option(4.0, "--refresh", help="Screen updates per second."),
+    ) -> None:
+        """Read-only live dashboard: nodes, robot, force, frames, scan step, bend, warnings."""
+        from rich.console import Console
+        from rich.live import Live
+
+        from spinemotion.bus import Bus
+        from spinemotion.monitor import MonitorModel, attach, render
+
+        rig = config_or_default(config)
+        if zenoh is not None:
+            rig.zenoh.config_file = zenoh
+        model = MonitorModel()
+        console = Console()
+        with Bus.from_config(rig, "monitor") as bus:
+            attach(bus, model)
+            deadline = None if duration is None else time.monotonic() + duration
+            stop = threading.Event()
+            signal.signal(signal.SIGINT, lambda *_: stop.set())
+            with Live(render(model, rig.rig), console=console, refresh_per_second=refresh_hz,
+                      auto_refresh=False) as live:
+                while not stop.wait(1.0 / refresh_hz):
+                    live.update(render(model, rig.rig), refresh=True)
+                    if deadline is not None and time.monotonic() > deadline:
+                        break
+
     @groups.bench.command("bus")
     def bench_bus(
         json_out: Path = typer.Option(None, "--json", help="Also write the result here."),

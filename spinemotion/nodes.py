@@ -19,6 +19,12 @@ NodeMain = Callable[[RigConfig, str, threading.Event], None]
 
 NODES: dict[str, str] = {
     "recorder": "spinemotion.recording:run_node",
+    "us": "spinemotion.drivers.us.node:run",
+    "tracker": "spinemotion.drivers.tracker.node:run",
+    "ft": "spinemotion.drivers.ft.node:run",
+    "mock_us": "spinemotion.mock_hw.us.node:run",
+    "mock_tracker": "spinemotion.mock_hw.tracker.node:run",
+    "mock_ft": "spinemotion.mock_hw.ft.node:run",
 }
 
 
