@@ -1,0 +1,183 @@
+"""The ultrasound frame-source interface (python-can's BusABC shape) shared by every back end.
+
+`FrameGrabber.read()` is the template: the back end's `_grab()` returns a raw image and what the
+source says about it (its own stamp and frame number, when it has them); the base stamps the frame
+on the host clock, crops the B-mode ROI, converts to 8-bit grey, counts frames and detects drops,
+and reconnects after `max_failures` failed grabs in a row.
+"""
+
+from __future__ import annotations
+
+import logging
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from spinemotion.errors import DeviceOperationError, DeviceUnavailableError, ProtocolError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RawFrame:
+    """What a back end grabbed: any-depth, any-channel image plus the source's own bookkeeping."""
+
+    image: np.ndarray
+    host_stamp_ns: int                       # host clock when the frame was complete here
+    device_stamp_ns: int = 0                 # the source's timestamp, 0 when it has none
+    device_frame_number: int | None = None   # the source's frame counter, when it has one
+    spacing: tuple[float, float] | None = None  # m/px the source reports (OpenIGTLink does)
+
+
+@dataclass
+class GrabbedFrame:
+    image: np.ndarray                        # uint8, H x W, the B-mode ROI
+    stamp_ns: int                            # acquisition time on the host clock
+    frame_counter: int                       # frames delivered by this grabber
+    device_stamp_ns: int
+    spacing: tuple[float, float]             # m per pixel along columns (x), along depth (y)
+    dropped: int                             # frames known lost since the previous frame
+
+
+@dataclass
+class GrabberCounters:
+    frames: int = 0
+    dropped: int = 0
+    bad_frames: int = 0                      # corrupt, undecodable or wrongly sized
+    timeouts: int = 0
+    reconnects: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+class DropDetector:
+    """Frames lost between two frames: from the source's counter when it has one, else from the
+    gap in arrival times (more than `gap_factor` nominal periods means frames were lost)."""
+
+    def __init__(self, expected_rate_hz: float, gap_factor: float = 1.5) -> None:
+        self.period_ns = 1e9 / expected_rate_hz
+        self.gap_factor = gap_factor
+        self._last_number: int | None = None
+        self._last_stamp_ns: int | None = None
+
+    def reset(self) -> None:
+        self._last_number = self._last_stamp_ns = None
+
+    def update(self, stamp_ns: int, device_number: int | None) -> int:
+        lost = 0
+        if device_number is not None and self._last_number is not None:
+            lost = max(0, device_number - self._last_number - 1)
+        elif device_number is None and self._last_stamp_ns is not None:
+            gap = (stamp_ns - self._last_stamp_ns) / self.period_ns
+            lost = round(gap) - 1 if gap > self.gap_factor else 0
+        self._last_number, self._last_stamp_ns = device_number, stamp_ns
+        return lost
+
+
+def to_gray8(image: np.ndarray) -> np.ndarray:
+    """8-bit single-channel grey from grey, BGR, BGRA or 16-bit/float input."""
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim == 3:
+        code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        image = cv2.cvtColor(image, code)
+    if image.ndim != 2:
+        raise ProtocolError(f"frame of shape {image.shape} is not a 2D image")
+    if image.dtype != np.uint8:
+        if np.issubdtype(image.dtype, np.floating):
+            image = np.clip(image * (255.0 if image.max(initial=0) <= 1.0 else 1.0), 0, 255)
+        elif image.dtype == np.uint16:
+            image = image >> 8
+        image = image.astype(np.uint8)
+    return np.ascontiguousarray(image)
+
+
+def crop(image: np.ndarray, roi: tuple[int, int, int, int] | None) -> np.ndarray:
+    """The ROI (x, y, width, height) of an image; ProtocolError when it does not fit."""
+    if roi is None:
+        return image
+    x, y, w, h = roi
+    if x < 0 or y < 0 or x + w > image.shape[1] or y + h > image.shape[0]:
+        raise ProtocolError(f"ROI {roi} does not fit a {image.shape[1]}x{image.shape[0]} frame")
+    return image[y:y + h, x:x + w]
+
+
+class FrameGrabber(ABC):
+    """Base of every frame source; back ends implement `_grab`, `_reconnect`, `_close`."""
+
+    def __init__(self, spacing: tuple[float, float] | None, roi: tuple[int, int, int, int] | None = None,
+                 expected_rate_hz: float = 30.0, latency_s: float = 0.0, max_failures: int = 3,
+                 source: str = "") -> None:
+        self.spacing = spacing
+        self.roi = roi
+        self.latency_ns = int(latency_s * 1e9)
+        self.max_failures = max_failures
+        self.source = source
+        self.counters = GrabberCounters()
+        self._drops = DropDetector(expected_rate_hz)
+        self._failures = 0
+        self._closed = False
+
+    def read(self, timeout_s: float = 1.0) -> GrabbedFrame:
+        """The next frame. DeviceTimeoutError when none comes in time, ProtocolError for a frame that
+        cannot be used (both counted); after `max_failures` in a row it reconnects first."""
+        if self._closed:
+            raise DeviceUnavailableError(f"frame grabber {self.source} is shut down")
+        if self._failures >= self.max_failures:
+            log.warning("frame grabber %s: %d failed grabs in a row; reconnecting",
+                        self.source, self._failures)
+            self.counters.reconnects += 1
+            self._drops.reset()
+            self._reconnect()
+            self._failures = 0
+        try:
+            raw = self._grab(timeout_s)
+            image = crop(to_gray8(raw.image), self.roi)
+            if self.spacing is None and raw.spacing is None:
+                raise ProtocolError(f"frame grabber {self.source}: no pixel spacing configured or sent")
+        except ProtocolError:
+            self.counters.bad_frames += 1
+            self._failures += 1
+            raise
+        except (DeviceOperationError, DeviceUnavailableError):
+            self._failures += 1
+            raise
+        self._failures = 0
+        return self._deliver(raw, image)
+
+    def _deliver(self, raw: RawFrame, image: np.ndarray) -> GrabbedFrame:
+        stamp_ns = raw.host_stamp_ns - self.latency_ns
+        lost = self._drops.update(raw.host_stamp_ns, raw.device_frame_number)
+        self.counters.frames += 1
+        self.counters.dropped += lost
+        spacing = self.spacing or raw.spacing  # the configured (calibrated) spacing wins
+        return GrabbedFrame(image, stamp_ns, self.counters.frames, raw.device_stamp_ns, spacing, lost)
+
+    def _link_lost(self, message: str) -> DeviceUnavailableError:
+        """The error for a dropped connection; it makes the next `read()` reconnect at once."""
+        self._failures = max(self._failures, self.max_failures - 1)
+        return DeviceUnavailableError(message)
+
+    @abstractmethod
+    def _grab(self, timeout_s: float) -> RawFrame: ...
+
+    @abstractmethod
+    def _reconnect(self) -> None: ...
+
+    @abstractmethod
+    def _close(self) -> None: ...
+
+    def shutdown(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._close()
+
+    def __enter__(self) -> FrameGrabber:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()

@@ -1,0 +1,184 @@
+"""OpenIGTLink IMAGE client: ultrasound streamed by a PLUS Server (or 3D Slicer, or the emulator).
+
+`igtl://host:18944` takes every IMAGE message; `igtl://host:18944/Image_Reference` only that device
+name. pyigtl decodes the messages (header, IMAGE body, v2 metadata). The socket loop is ours, and
+small, because pyigtl's client keeps only the newest message per device (frames would vanish
+uncounted), polls at 10 ms (latency), skips the body CRC and prints tracebacks instead of raising.
+Each message's CRC-64 is checked here; a corrupt one is dropped and counted (`bad_frames`), and the
+counter gap it leaves is counted as a drop. The device frame number comes from the v2 metadata key
+`FrameNumber` when the sender sets it, otherwise drops are judged from arrival times.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import socket
+import struct
+import threading
+import time
+from collections import deque
+from urllib.parse import urlparse
+
+import numpy as np
+from pyigtl.messages import CRC64, ImageMessage, MessageBase
+from spinemotion.drivers.us.base import FrameGrabber, RawFrame
+
+from spinemotion.errors import ConfigError, DeviceTimeoutError, DeviceUnavailableError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PORT = 18944
+QUEUE_FRAMES = 4
+MAX_BODY = 64 * 1024 * 1024
+_HEADER = struct.Struct("> H 12s 20s II Q Q")
+
+
+def parse_igtl_url(url: str) -> tuple[str, int, str | None]:
+    parsed = urlparse(url)
+    if parsed.scheme != "igtl" or not parsed.hostname:
+        raise ConfigError(f"us.url {url!r}: expected igtl://host[:port][/device]")
+    device = parsed.path.strip("/") or None
+    return parsed.hostname, parsed.port or DEFAULT_PORT, device
+
+
+def decode_message(header: bytes, body: bytes) -> tuple[dict, ImageMessage | None]:
+    """Header fields and, for a valid IMAGE, the message; ValueError when the CRC does not match."""
+    fields = MessageBase.parse_header(header)
+    crc = _HEADER.unpack(header)[-1]
+    if CRC64(body) != crc:
+        raise ValueError(f"OpenIGTLink {fields['message_type']} from {fields['device_name']!r}: bad CRC-64")
+    if fields["message_type"] != "IMAGE":
+        return fields, None
+    message = ImageMessage()
+    message.unpack(fields, body)
+    return fields, message
+
+
+class IgtlGrabber(FrameGrabber):
+    def __init__(self, url: str, spacing: tuple[float, float] | None = None,
+                 roi: tuple[int, int, int, int] | None = None, expected_rate_hz: float = 30.0,
+                 latency_s: float = 0.0, max_failures: int = 3, connect_timeout_s: float = 2.0) -> None:
+        self.url = url
+        self.host, self.port, self.device_name = parse_igtl_url(url)
+        self.connect_timeout_s = connect_timeout_s
+        self._frames: deque[RawFrame] = deque(maxlen=QUEUE_FRAMES)
+        self._ready = threading.Condition()
+        self._broken = False
+        self._stop = threading.Event()
+        self._sock: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self.bad_messages = 0
+        super().__init__(spacing, roi, expected_rate_hz, latency_s, max_failures, source=url)
+        self._open()
+
+    def _open(self) -> None:
+        try:
+            sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
+        except OSError as err:
+            raise DeviceUnavailableError(
+                f"frame grabber: no OpenIGTLink server at {self.url}: {err}") from err
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.settimeout(0.2)
+        self._sock = sock
+        self._broken = False
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._reader, args=(sock,), name="us-igtl", daemon=True)
+        self._thread.start()
+
+    # -- reader thread ---------------------------------------------------------------------------
+
+    def _reader(self, sock: socket.socket) -> None:
+        try:
+            while not self._stop.is_set():
+                header = self._recv_exact(sock, MessageBase.IGTL_HEADER_SIZE)
+                if header is None:
+                    break
+                body_size = _HEADER.unpack(header)[5]
+                if body_size > MAX_BODY:
+                    log.warning("frame grabber %s: message of %d bytes; resynchronising", self.url, body_size)
+                    break
+                body = self._recv_exact(sock, body_size)
+                if body is None:
+                    break
+                self._message(header, body, time.time_ns())
+        finally:
+            with self._ready:
+                self._broken = True
+                self._ready.notify_all()
+
+    def _recv_exact(self, sock: socket.socket, n: int) -> bytes | None:
+        chunks, got = [], 0
+        while got < n:
+            if self._stop.is_set():
+                return None
+            try:
+                chunk = sock.recv(n - got)
+            except TimeoutError:
+                continue
+            except OSError:
+                return None
+            if not chunk:
+                return None
+            chunks.append(chunk)
+            got += len(chunk)
+        return b"".join(chunks)
+
+    def _message(self, header: bytes, body: bytes, stamp_ns: int) -> None:
+        try:
+            fields, message = decode_message(header, body)
+        except (ValueError, struct.error, NotImplementedError, KeyError) as err:
+            self.counters.bad_frames += 1
+            self.bad_messages += 1
+            log.warning("frame grabber %s: dropped a message: %s", self.url, err)
+            return
+        if message is None or (self.device_name and fields["device_name"] != self.device_name):
+            return
+        frame_number = message.metadata.get("FrameNumber")
+        raw = RawFrame(
+            image=np.asarray(message.image)[0],
+            host_stamp_ns=stamp_ns,
+            device_stamp_ns=round(fields["timestamp"] * 1e9),
+            device_frame_number=int(frame_number) if frame_number is not None else None,
+            spacing=_spacing(message.ijk_to_world_matrix),
+        )
+        with self._ready:
+            self._frames.append(raw)
+            self._ready.notify_all()
+
+    # -- grabber ---------------------------------------------------------------------------------
+
+    def _grab(self, timeout_s: float) -> RawFrame:
+        with self._ready:
+            self._ready.wait_for(lambda: self._frames or self._broken, timeout=timeout_s)
+            if self._frames:
+                return self._frames.popleft()
+            if self._broken:
+                raise self._link_lost(f"frame grabber: connection to {self.url} lost")
+        self.counters.timeouts += 1
+        raise DeviceTimeoutError(f"frame grabber: no IMAGE from {self.url} within {timeout_s} s")
+
+    def _reconnect(self) -> None:
+        self._close()
+        self._open()
+
+    def _close(self) -> None:
+        self._stop.set()
+        sock, self._sock = self._sock, None
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+            sock.close()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout=1.0)
+        with self._ready:
+            self._frames.clear()
+
+
+def _spacing(ijk_to_world: np.ndarray) -> tuple[float, float]:
+    """Pixel spacing (m) along i (columns) and j (rows) from the IMAGE matrix, which is in mm."""
+    matrix = np.asarray(ijk_to_world, dtype=float)
+    # float32 on the wire: round to 1 nm so 0.15 mm stays 0.15 mm
+    return (round(float(np.linalg.norm(matrix[:3, 0])) * 1e-3, 9),
+            round(float(np.linalg.norm(matrix[:3, 1])) * 1e-3, 9))

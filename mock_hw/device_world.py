@@ -1,0 +1,151 @@
+"""What the device emulators (US, tracker, F/T) know of the simulated world, behind one tiny interface.
+
+`WorldView` has two reads: the true probe state (flange pose, contact force) that the robot emulator
+publishes on `sim/probe`, and the phantom state of `sim/phantom`. `BusWorld` is fed by the bus, as
+in a running rig; `StaticWorld` is a plain in-process object for unit tests and benches, so an
+emulator runs over its real socket or pty without Zenoh. `RigTruth` holds the true mounting
+transforms of the mock rig (where the markers, the sensor and the probe sit); emulators use it to
+turn the world into device readings, and only emulators and the scorer may read it.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from spinemotion.geometry import from_quat, inv, make_T
+
+if TYPE_CHECKING:
+    from spinemotion.bus import Bus
+    from spinemotion.config import RigConfig
+
+
+@dataclass(frozen=True)
+class ProbeTruth:
+    stamp_ns: int
+    T_R_F: np.ndarray                       # true flange pose in the robot base
+    contact_force_R: np.ndarray             # N, force of the gelatin on the probe, in R
+    in_contact: bool
+
+
+@dataclass(frozen=True)
+class PhantomTruth:
+    stamp_ns: int
+    anatomy: str = "procedural"
+    seed: int = 0
+    direction: str = "neutral"
+    fraction: float = 0.0
+    time_s: float = 0.0
+
+
+class WorldView(Protocol):
+    def probe_state(self) -> ProbeTruth | None: ...
+
+    def phantom_state(self) -> PhantomTruth | None: ...
+
+
+def _R(columns: list[list[float]]) -> np.ndarray:
+    return np.array(columns, dtype=float).T
+
+
+@dataclass
+class RigTruth:
+    """True geometry of the mock rig (metres). Defaults: the tracker 1.4 m in front of the robot,
+    looking along +y_R; the phantom prone on the table, posterior side up (+z_R), superior along +y_R;
+    the probe along the flange z axis with its face 0.15 m from the flange."""
+
+    T_O_R: np.ndarray = field(default_factory=lambda: inv(make_T(
+        _R([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), [0.55, -1.4, 0.6])))
+    T_R_P: np.ndarray = field(default_factory=lambda: make_T(   # axes as mock_hw.phantom places it
+        np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]]), [0.6, -0.11, 0.06]))
+    T_F_Mp: np.ndarray = field(default_factory=lambda: make_T(t=[0.0, 0.06, 0.08]))   # probe marker
+    T_P_Mr: np.ndarray = field(default_factory=lambda: make_T(t=[-0.02, 0.0, -0.12]))  # reference marker
+    T_F_S: np.ndarray = field(default_factory=lambda: make_T(t=[0.0, 0.0, 0.01]))     # F/T sensor
+    probe_face_F: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.15]))
+    # Image frame U: origin at the top-left pixel of a 48 mm wide image, x along x_F, depth along z_F.
+    T_F_U: np.ndarray = field(default_factory=lambda: make_T(
+        _R([[1, 0, 0], [0, 0, 1], [0, -1, 0]]), [-0.024, 0.0, 0.15]))
+
+    def T_O_probe_marker(self, T_R_F: np.ndarray) -> np.ndarray:
+        return self.T_O_R @ T_R_F @ self.T_F_Mp
+
+    def T_O_reference_marker(self) -> np.ndarray:
+        return self.T_O_R @ self.T_R_P @ self.T_P_Mr
+
+
+class StaticWorld:
+    """An in-process world: tests and benches set the probe and phantom states directly."""
+
+    def __init__(self, probe: ProbeTruth | None = None, phantom: PhantomTruth | None = None) -> None:
+        self._lock = threading.Lock()
+        self._probe = probe
+        self._phantom = phantom
+
+    def set_probe(self, probe: ProbeTruth | None) -> None:
+        with self._lock:
+            self._probe = probe
+
+    def set_phantom(self, phantom: PhantomTruth | None) -> None:
+        with self._lock:
+            self._phantom = phantom
+
+    def probe_state(self) -> ProbeTruth | None:
+        with self._lock:
+            return self._probe
+
+    def phantom_state(self) -> PhantomTruth | None:
+        with self._lock:
+            return self._phantom
+
+
+def resting_probe(truth: RigTruth, force_N: float = 5.0, stamp_ns: int = 0,
+                  face_R: tuple[float, float, float] = (0.6, 0.0, 0.15)) -> ProbeTruth:
+    """The probe standing on the phantom's back at `face_R`, pressing with `force_N` (benches, tests)."""
+    down = np.diag([1.0, -1.0, -1.0])  # flange z pointing down, -z_R
+    T_R_F = make_T(down, np.asarray(face_R) - down @ truth.probe_face_F)
+    return ProbeTruth(stamp_ns, T_R_F, np.array([0.0, 0.0, force_N]), force_N > 0)
+
+
+class BusWorld:
+    """The world as the robot and phantom emulators publish it on `sim/probe` and `sim/phantom`."""
+
+    def __init__(self, bus: Bus) -> None:
+        from spinemotion.msgs import SimPhantomState, SimProbeState
+
+        self._probe: ProbeTruth | None = None
+        self._phantom: PhantomTruth | None = None
+        bus.subscriber("sim/probe", SimProbeState, self._on_probe, maxlen=1)
+        bus.subscriber("sim/phantom", SimPhantomState, self._on_phantom, maxlen=1)
+
+    def _on_probe(self, msg) -> None:
+        p, q = msg.T_R_F.position, msg.T_R_F.orientation
+        quat = [q.x, q.y, q.z, q.w] if (q.x, q.y, q.z, q.w) != (0, 0, 0, 0) else [0, 0, 0, 1]
+        f = msg.contact_force
+        self._probe = ProbeTruth(int(msg.stamp_ns), from_quat(quat, [p.x, p.y, p.z]),
+                                 np.array([f.x, f.y, f.z]), bool(msg.in_contact))
+
+    def _on_phantom(self, msg) -> None:
+        self._phantom = PhantomTruth(int(msg.stamp_ns), msg.anatomy, int(msg.seed), msg.direction,
+                                     float(msg.fraction), float(msg.time_s))
+
+    def probe_state(self) -> ProbeTruth | None:
+        return self._probe
+
+    def phantom_state(self) -> PhantomTruth | None:
+        return self._phantom
+
+
+def truth_for(config: RigConfig) -> RigTruth:
+    """The mock rig's truth for a config: the phantom placed where `mock_hw.phantom` places it."""
+    truth = RigTruth()
+    try:
+        from spinemotion.mock_hw.phantom import Phantom, make_anatomy
+
+        phantom = Phantom(make_anatomy(config.phantom.anatomy, config.phantom.seed), seed=config.phantom.seed)
+        truth.T_R_P = phantom.T_R_P
+    except ImportError:  # the physics is optional for the device emulators
+        pass
+    return truth

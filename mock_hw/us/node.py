@@ -1,0 +1,73 @@
+"""`spinemotion node mock_us`: the emulated US machine, MJPEG on the port of `us.url` (when it is an
+http URL on loopback) and OpenIGTLink on `igtl_port` (default 18944, or the port of an igtl:// url).
+
+Frames come from the B-mode simulator when `mock_hw.bmode` is there (`source: bmode`, the default),
+else from the plane stand-in (`source: plane`). The screen is `screen_size` (default 640x480) with
+the image at `us.roi` when a ROI is configured. Fault parameters: UsFaults fields in the node's args.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+from urllib.parse import urlparse
+
+from spinemotion.mock_hw.device_world import BusWorld, RigTruth, truth_for
+from spinemotion.mock_hw.us.emulator import Screen, UsEmulator, UsFaults
+from spinemotion.mock_hw.us.image_source import ImageSource, PlaneSource
+from spinemotion.mock_hw.us.servers import IgtlServer, MjpegServer
+
+from spinemotion.config import RigConfig
+
+log = logging.getLogger(__name__)
+
+
+def image_source(config: RigConfig, truth: RigTruth, kind: str) -> ImageSource:
+    if kind == "bmode":
+        try:
+            from spinemotion.mock_hw.us.image_source import BModeSource
+
+            return BModeSource(truth, config.phantom.anatomy, config.phantom.seed)
+        except ImportError as err:
+            log.warning("B-mode simulator unavailable (%s); using the plane stand-in", err)
+    return PlaneSource(truth, spacing=tuple(config.us.spacing), seed=config.phantom.seed)
+
+
+def ports(config: RigConfig, args: dict) -> tuple[int | None, int]:
+    url = urlparse(config.us.url)
+    if url.hostname not in (None, "127.0.0.1", "localhost"):
+        raise ValueError(f"us.url {config.us.url!r}: the emulator serves loopback only")
+    http_port = url.port or 80 if url.scheme == "http" else None
+    igtl_port = url.port or 18944 if url.scheme == "igtl" else int(args.get("igtl_port", 18944))
+    return http_port, igtl_port
+
+
+def run(config: RigConfig, name: str, stop: threading.Event) -> None:
+    from spinemotion.drivers.device_node import node_args
+
+    from spinemotion.node import NodeRuntime
+
+    args = node_args(config, name)
+    fields = {f.name for f in dataclasses.fields(UsFaults)}
+    faults = UsFaults(**{k: v for k, v in args.items() if k in fields})
+    truth = truth_for(config)
+    source = image_source(config, truth, str(args.get("source", "bmode")))
+    roi = tuple(config.us.roi) if config.us.roi else None
+    screen = Screen(tuple(args.get("screen_size", (640, 480))), roi) if roi else Screen()
+    http_port, igtl_port = ports(config, args)
+    with NodeRuntime(config, name) as runtime:
+        rate = float(args.get("rate_hz", config.us.expected_rate_hz))
+        emulator = UsEmulator(BusWorld(runtime.bus), source, rate, screen, faults,
+                              stamp_strip=bool(args.get("stamp_strip", False))).start()
+        servers = [IgtlServer(emulator, igtl_port).start()]
+        if http_port is not None:
+            servers.append(MjpegServer(emulator, http_port).start())
+        runtime._extra_counters = lambda: {"rendered": emulator.rendered, "sent": emulator.sent,
+                                           "dropped": emulator.dropped}
+        log.info("%s: US emulator at %.0f Hz: %s", name, emulator.rate_hz, ", ".join(s.url for s in servers))
+        runtime.status = "ok"
+        stop.wait()
+        for server in servers:
+            server.stop()
+        emulator.stop()

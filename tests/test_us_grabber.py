@@ -1,0 +1,155 @@
+"""The frame grabber against the emulated US machine: cv2.VideoCapture on the MJPEG URL and the
+OpenIGTLink IMAGE client, with stamps, counters, ROI, spacing and every injected fault."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from spinemotion.drivers.us.base import DropDetector, crop, to_gray8
+from spinemotion.drivers.us.igtl import IgtlGrabber, parse_igtl_url
+from spinemotion.drivers.us.opencv_capture import OpenCvGrabber
+from spinemotion.mock_hw.device_world import RigTruth, StaticWorld, resting_probe
+from spinemotion.mock_hw.us.emulator import Screen, UsEmulator, decode_stamp_strip, encode_stamp_strip
+from spinemotion.mock_hw.us.image_source import PlaneSource
+from spinemotion.mock_hw.us.servers import IgtlServer, MjpegServer
+
+from spinemotion.errors import ConfigError, DeviceTimeoutError, DeviceUnavailableError, ProtocolError
+
+ROI = (160, 80, 320, 240)
+SPACING = (0.15e-3, 0.25e-3)
+
+
+@pytest.fixture
+def world():
+    return StaticWorld(resting_probe(RigTruth()))
+
+
+@pytest.fixture
+def machine(world):
+    screen = Screen((640, 480), ROI)
+    emulator = UsEmulator(world, PlaneSource(RigTruth()), 30.0, screen, stamp_strip=True).start()
+    mjpeg, igtl = MjpegServer(emulator).start(), IgtlServer(emulator).start()
+    yield emulator, mjpeg, igtl
+    mjpeg.stop()
+    igtl.stop()
+    emulator.stop()
+
+
+def read_frames(grabber, n: int) -> list:
+    return [grabber.read(1.0) for _ in range(n)]
+
+
+def test_mjpeg_stream_through_cv2_videocapture(machine):
+    _, mjpeg, _ = machine
+    with OpenCvGrabber(mjpeg.url, SPACING, roi=ROI) as grabber:
+        frames = read_frames(grabber, 20)
+        received_ns = time.time_ns()
+    image = frames[-1].image
+    assert image.shape == (240, 320) and image.dtype == np.uint8
+    assert [f.frame_counter for f in frames] == list(range(1, 21))
+    stamps = np.array([f.stamp_ns for f in frames])
+    assert np.all(np.diff(stamps) > 0) and abs(np.median(np.diff(stamps)) - 33.3e6) < 8e6
+    render = decode_stamp_strip(image)  # the emulator's render stamp, through JPEG and the crop
+    assert 0 <= frames[-1].stamp_ns - render < 200e6 and received_ns >= frames[-1].stamp_ns
+    assert frames[-1].spacing == SPACING and frames[-1].device_stamp_ns == 0
+    rows = image[20:, :].mean(axis=1)  # the bone echo of the plane stand-in, 20 mm deep: row 80
+    assert abs(int(np.argmax(rows)) + 20 - 80) <= 3
+
+
+def test_igtl_stream_with_device_stamps_and_frame_numbers(machine):
+    _, _, igtl = machine
+    with IgtlGrabber(igtl.url, spacing=None) as grabber:
+        frames = read_frames(grabber, 15)
+    last = frames[-1]
+    assert last.image.shape == (240, 320)
+    assert last.spacing == pytest.approx(SPACING)
+    assert last.device_stamp_ns == pytest.approx(decode_stamp_strip(last.image), abs=2000)
+    assert 0 <= last.stamp_ns - last.device_stamp_ns < 200e6
+    assert [f.frame_counter for f in frames] == list(range(1, 16)) and grabber.counters.dropped == 0
+
+
+def test_igtl_drops_counted_from_frame_numbers(machine):
+    emulator, _, igtl = machine
+    with IgtlGrabber(igtl.url) as grabber:
+        read_frames(grabber, 3)
+        emulator.drop_next(4)
+        frames = read_frames(grabber, 6)
+    assert grabber.counters.dropped == 4 and sum(f.dropped for f in frames) == 4
+
+
+def test_igtl_corrupt_messages_dropped_and_counted(machine):
+    emulator, _, igtl = machine
+    with IgtlGrabber(igtl.url) as grabber:
+        read_frames(grabber, 2)
+        emulator.corrupt_next(2)
+        read_frames(grabber, 5)
+    assert grabber.counters.bad_frames == 2 and grabber.counters.dropped == 2
+
+
+def test_mjpeg_drops_counted_from_arrival_gaps(machine):
+    emulator, mjpeg, _ = machine
+    with OpenCvGrabber(mjpeg.url, SPACING, roi=ROI) as grabber:
+        read_frames(grabber, 5)
+        emulator.drop_next(6)
+        read_frames(grabber, 8)
+    assert 4 <= grabber.counters.dropped <= 8  # judged from timing on a busy machine
+
+
+@pytest.mark.parametrize("kind", ["mjpeg", "igtl"])
+def test_stall_times_out_and_disconnect_reconnects(machine, kind):
+    emulator, mjpeg, igtl = machine
+    grabber = OpenCvGrabber(mjpeg.url, SPACING, roi=ROI) if kind == "mjpeg" else IgtlGrabber(igtl.url)
+    with grabber:
+        read_frames(grabber, 2)
+        emulator.stall(0.6)
+        time.sleep(0.15)  # let already queued frames drain
+        with pytest.raises(DeviceTimeoutError):
+            while True:
+                grabber.read(0.2)
+        time.sleep(0.5)
+        read_frames(grabber, 2)
+        emulator.disconnect()
+        with pytest.raises(DeviceUnavailableError):
+            while True:
+                grabber.read(1.0)
+        frame = grabber.read(2.0)  # reconnects first
+        assert frame.image.shape == (240, 320)
+        assert grabber.counters.reconnects == 1 and grabber.counters.timeouts >= 1
+
+
+def test_no_acoustic_contact_gives_a_dark_image(machine, world):
+    _, _, igtl = machine
+    world.set_probe(resting_probe(RigTruth(), force_N=0.0))
+    with IgtlGrabber(igtl.url) as grabber:
+        read_frames(grabber, 3)
+        image = grabber.read(1.0).image
+    assert image[16:].mean() < 8
+
+
+def test_unreachable_sources_fail_clearly():
+    from spinemotion.bus import free_port
+
+    port = free_port()
+    with pytest.raises(DeviceUnavailableError, match="OpenIGTLink"):
+        IgtlGrabber(f"igtl://127.0.0.1:{port}")
+    with pytest.raises(DeviceUnavailableError, match="cannot open"):
+        OpenCvGrabber(f"http://127.0.0.1:{port}/stream.mjpg", SPACING)
+    with pytest.raises(ConfigError):
+        parse_igtl_url("http://x")
+    assert parse_igtl_url("igtl://127.0.0.1/Image_Probe") == ("127.0.0.1", 18944, "Image_Probe")
+
+
+def test_image_helpers():
+    bgr = np.zeros((4, 6, 3), np.uint8)
+    bgr[..., 1] = 200
+    assert to_gray8(bgr).shape == (4, 6) and to_gray8(np.full((2, 2), 65535, np.uint16)).max() == 255
+    with pytest.raises(ProtocolError, match="ROI"):
+        crop(np.zeros((10, 10), np.uint8), (5, 5, 10, 10))
+    image = np.zeros((16, 256), np.uint8)
+    encode_stamp_strip(image, 1_797_000_000_123_456_789)
+    assert decode_stamp_strip(image) == 1_797_000_000_123_456_789
+    detector = DropDetector(30.0)
+    assert [detector.update(int(t * 1e9 / 30), None) for t in (0, 1, 2, 5, 6)] == [0, 0, 0, 2, 0]
+    assert [detector.update(0, n) for n in (10, 11, 14)] == [0, 0, 2]
