@@ -1,0 +1,368 @@
+"""Registration of the neutral CBCT spine model to a labelled ultrasound cloud at maximal bending.
+
+`register(model, cloud, direction, params)` reads as the list of steps:
+
+1. chain correction: the bottom vertebra does not move between the CBCT and any sweep, so a robust
+   ICP of its mesh to its own points measures the calibration chain's error where the cloud is; the
+   cloud is corrected by it (roll about the sweep axis and translation free, the other rotations
+   damped, since a partial posterior patch pins them poorly);
+2. coarse alignment: search over the bend s and a small offset of the driver (descendants follow with
+   attenuated offsets), scored by a robust nearest-neighbour cost (the paper does this by hand; a
+   manual offset, the paper's L1 adjustment, can seed or replace the search);
+3. relabelling of points that sit clearly on another vertebra than their label says;
+4. fine alignment: the paper's constrained, axis-biased ICP per vertebra (`fusion.icp`);
+5. kinematic fit: the driver's registered motion gives Theta_max, D_max, u, v; the attenuation a_l is
+   updated by the paper's exponentially smoothed rule driven by Chamfer and HD95 (`fusion.model_fit`);
+6. quality: Chamfer distance and symmetric HD95 per vertebra (`fusion.metrics`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from spinemotion.config import BEND_DIRECTIONS
+from spinemotion.errors import ConfigError
+from spinemotion.geometry import from_rotvec, inv, make_T, to_rotvec
+
+from .cloud import UNLABELLED, LabelledCloud
+from .icp import IcpParams, SurfaceTarget, constrained_icp
+from .kinematics import KinematicModel, initial_model
+from .metrics import SurfaceAgreement, surface_agreement, visible_samples
+from .model_fit import FitParams, fit_kinematic_model
+from .spine_model import SpineModel
+
+
+def _chain_icp() -> IcpParams:
+    return IcpParams(
+        w_t_perp=1.0,
+        w_r_perp=0.3,
+        trust_rotation=np.radians(3.0),
+        trust_translation=25e-3,
+        max_iterations=60,
+        max_distance=15e-3,
+    )
+
+
+class ChainCorrectionParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = True
+    icp: IcpParams = Field(default_factory=_chain_icp)
+
+
+class CoarseParams(BaseModel):
+    """Automatic coarse alignment; `manual_offset` is the operator's driver offset (rotvec rad, t m)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    auto: bool = True
+    s_grid: list[float] = Field(default_factory=lambda: [-0.25, 0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75])
+    manual_offset: list[float] | None = None
+    points_per_level: int = Field(150, ge=20)
+    robust_scale: float = Field(2e-3, gt=0)  # soft-L1 scale of the nearest-neighbour cost, m
+    max_iterations: int = Field(40, ge=1)  # of the kinematic ICP; the fine ICP finishes the job
+
+
+class RegistrationParams(BaseModel):
+    """Everything registration needs besides the data; defaults are the ones evaluated."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    voxel: float = Field(1.0e-3, ge=0)  # cloud downsampling, m
+    sample_spacing: float = Field(0.7e-3, gt=0)  # model surface samples, m
+    max_bend: dict[str, float] = Field(
+        default_factory=lambda: {
+            "left_lateral": np.radians(20.0),
+            "right_lateral": np.radians(20.0),
+            "flexion": np.radians(15.0),
+        }
+    )
+    relabel_margin: float = Field(2e-3, gt=0)  # move a point to a vertebra this much closer
+    assign_distance: float = Field(4e-3, gt=0)  # give unlabelled points to a vertebra this close
+    chain: ChainCorrectionParams = Field(default_factory=ChainCorrectionParams)
+    coarse: CoarseParams = Field(default_factory=CoarseParams)
+    icp: IcpParams = Field(default_factory=IcpParams)
+    fit: FitParams = Field(default_factory=FitParams)
+
+
+@dataclass
+class RegistrationResult:
+    direction: str
+    poses: dict[str, np.ndarray]  # registered T_C_L per level
+    coarse_poses: dict[str, np.ndarray]
+    kinematic_model: KinematicModel
+    chain_correction: np.ndarray  # E: cloud as measured = E @ cloud in C
+    cloud: LabelledCloud  # corrected, downsampled, relabelled cloud in C
+    quality: dict[str, SurfaceAgreement]
+    coarse_s: float
+    timings_s: dict[str, float] = field(default_factory=dict)
+    reports: dict[str, dict] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        """Poses, parameters and metrics for the results file (SI, plus mm/deg for people)."""
+        return {
+            "direction": self.direction,
+            "poses_T_C_L": {k: T.tolist() for k, T in self.poses.items()},
+            "coarse_poses_T_C_L": {k: T.tolist() for k, T in self.coarse_poses.items()},
+            "coarse_s": self.coarse_s,
+            "chain_correction_T": self.chain_correction.tolist(),
+            "chain_correction_mm_deg": [
+                float(np.linalg.norm(self.chain_correction[:3, 3]) * 1e3),
+                float(np.degrees(np.linalg.norm(to_rotvec(self.chain_correction)))),
+            ],
+            "kinematic_model": self.kinematic_model.as_dict(),
+            "quality": {k: q.as_dict_mm() for k, q in self.quality.items()},
+            "quality_definitions": "chamfer: mean of cloud->mesh and visible-mesh->cloud mean distances; "
+            "hd95: max of the two directed 95th percentiles",
+            "timings_s": self.timings_s,
+            "reports": self.reports,
+        }
+
+
+def offset_transform(x6: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Rotation (rotvec x6[:3]) about `centre`, then translation x6[3:]."""
+    return make_T(t=centre + x6[3:]) @ from_rotvec(x6[:3]) @ make_T(t=-centre)
+
+
+def kinematic_poses(kin: KinematicModel, s: float, x6: np.ndarray) -> dict[str, np.ndarray]:
+    """Model poses at s with the driver offset x6, attenuated down the chain like the bend itself."""
+    poses = {}
+    for level in kin.levels:
+        T = kin.H(level, s) @ kin.T_C_L0[level]
+        a = kin.attenuation[level]
+        poses[level] = offset_transform(a * x6, T[:3, 3]) @ T if a > 0 else T
+    return poses
+
+
+def visible_target(model: SpineModel, level: str, view: np.ndarray, spacing: float) -> SurfaceTarget:
+    """The part of a vertebra an ultrasound beam along `view` can meet: facing it, first along it.
+
+    Bone points in a sweep lie only there; matching them to the whole mesh would let a far-off
+    posterior point sit happily on some inner wall (canal, body), which makes the cost blind.
+    """
+    samples, normals = model.surface_samples(level, spacing)
+    view_L = model.T_C_L0[level][:3, :3].T @ (view / np.linalg.norm(view))
+    mask = visible_samples(samples, normals, view_L, samples, cell=2e-3, depth_tolerance=4e-3)
+    return SurfaceTarget(samples[mask], normals[mask])
+
+
+def split_by_level(cloud: LabelledCloud, levels: tuple[str, ...]) -> dict[str, np.ndarray]:
+    return {level: cloud.of_level(i) for i, level in enumerate(levels, start=1)}
+
+
+def correct_chain(
+    model: SpineModel, target: SurfaceTarget, points: np.ndarray, params: ChainCorrectionParams
+) -> tuple[np.ndarray, dict]:
+    """E such that the measured cloud = E @ true cloud, from the fixed bottom vertebra's points."""
+    if not params.enabled:
+        return np.eye(4), {"enabled": False}
+    T0 = model.T_C_L0[model.fixed]
+    sup = model.axes.superior
+    T_fit, report = constrained_icp(target, points, T0, sup, sup, params.icp)
+    return T_fit @ inv(T0), report
+
+
+def coarse_align(
+    kin: KinematicModel,
+    targets: dict[str, SurfaceTarget],
+    by_level: dict[str, np.ndarray],
+    params: CoarseParams,
+    initial_offset: np.ndarray | None = None,
+) -> tuple[float, np.ndarray, dict]:
+    """(s, driver offset x6, report): a grid over s, then a kinematic ICP over (s, x6).
+
+    The kinematic ICP matches points to the model once per iteration, then takes a robust
+    Levenberg-Marquardt step on point-to-plane residuals (plus a weak point-to-point term so that
+    the model cannot slide along flat patches) with those matches held fixed; the Jacobian is a
+    finite difference of the model poses only, so no nearest-neighbour search happens inside it.
+    """
+    rng = np.random.default_rng(0)
+    moving = [lv for lv in kin.levels if kin.attenuation[lv] > 0 and len(by_level.get(lv, ())) > 0]
+    if not moving:
+        raise ConfigError("coarse alignment: the cloud has no labelled points on any moving vertebra")
+    sample = {}
+    for lv in moving:
+        pts = by_level[lv]
+        sample[lv] = (
+            pts[rng.choice(len(pts), params.points_per_level, replace=False)]
+            if len(pts) > params.points_per_level
+            else pts
+        )
+    manual = np.zeros(6) if params.manual_offset is None else np.asarray(params.manual_offset, dtype=float)
+    if manual.shape != (6,):
+        raise ConfigError(
+            f"coarse.manual_offset must have 6 values (rotvec rad, translation m), got {manual}"
+        )
+    start = manual.copy()
+    if initial_offset is not None:
+        start = start + np.concatenate([to_rotvec(initial_offset), initial_offset[:3, 3]])
+    if not params.auto:
+        return 0.0, start, {"auto": False}
+
+    def cost(x: np.ndarray) -> float:
+        poses = kinematic_poses(kin, x[0], x[1:])
+        d = np.concatenate([targets[lv].match(sample[lv], poses[lv])[0] for lv in moving])
+        return float(np.sum(np.sqrt(1.0 + (d / params.robust_scale) ** 2) - 1.0))
+
+    offsets = [start] if np.allclose(start, manual) else [start, manual]
+    grid = sorted(
+        ((cost(np.concatenate([[s], off])), s, off) for s in params.s_grid for off in offsets),
+        key=lambda item: item[0],
+    )
+    x, iterations = _kinematic_icp(
+        kin, targets, sample, moving, np.concatenate([[grid[0][1]], grid[0][2]]), params
+    )
+    return (
+        float(x[0]),
+        x[1:],
+        {"auto": True, "iterations": iterations, "grid_best_s": grid[0][1], "cost": cost(x)},
+    )
+
+
+_COARSE_SCALE = np.array([0.3, 0.05, 0.05, 0.05, 5e-3, 5e-3, 5e-3])  # s, rotvec (rad), t (m)
+
+
+def _kinematic_icp(
+    kin: KinematicModel,
+    targets: dict[str, SurfaceTarget],
+    sample: dict[str, np.ndarray],
+    moving: list[str],
+    x: np.ndarray,
+    params: CoarseParams,
+) -> tuple[np.ndarray, int]:
+    points = np.vstack([sample[lv] for lv in moving])
+    owner = np.concatenate([np.full(len(sample[lv]), i) for i, lv in enumerate(moving)])
+    damping, iterations = 1e-3, 0
+    for iterations in range(1, params.max_iterations + 1):  # noqa: B007 (reported)
+        poses = kinematic_poses(kin, x[0], x[1:])
+        matched_L, normals_L = np.empty_like(points), np.empty_like(points)
+        for i, lv in enumerate(moving):
+            rows = owner == i
+            T = poses[lv]
+            _, nearest, normals = targets[lv].match(points[rows], T)
+            matched_L[rows] = (nearest - T[:3, 3]) @ T[:3, :3]
+            normals_L[rows] = normals @ T[:3, :3]
+
+        def residual(x_try: np.ndarray, matched_L=matched_L, normals_L=normals_L) -> np.ndarray:
+            posed = kinematic_poses(kin, x_try[0], x_try[1:])
+            R = np.stack([posed[lv][:3, :3] for lv in moving])[owner]
+            t = np.stack([posed[lv][:3, 3] for lv in moving])[owner]
+            diff = np.einsum("nij,nj->ni", R, matched_L) + t - points
+            normal = np.einsum("nij,nj->ni", R, normals_L)
+            return np.concatenate([np.einsum("ni,ni->n", normal, diff), 0.3 * diff.ravel()])
+
+        r0 = residual(x)
+        J = np.empty((len(r0), len(x)))
+        for k in range(len(x)):
+            dx = np.zeros(len(x))
+            dx[k] = 1e-3 * _COARSE_SCALE[k]
+            J[:, k] = (residual(x + dx) - r0) / dx[k]
+        w = 1.0 / np.sqrt(1.0 + (r0 / params.robust_scale) ** 2)  # soft-L1 (IRLS) weights
+        Js = J * _COARSE_SCALE
+        H = (Js * w[:, None]).T @ Js
+        step = -np.linalg.solve(H + damping * np.diag(np.diag(H) + 1e-12), (Js * w[:, None]).T @ r0)
+        x = x + step * _COARSE_SCALE
+        if np.max(np.abs(step)) < 1e-3:
+            break
+    return x, iterations
+
+
+def relabel(
+    cloud: LabelledCloud,
+    levels: tuple[str, ...],
+    targets: dict[str, SurfaceTarget],
+    poses: dict[str, np.ndarray],
+    margin: float,
+    assign_distance: float,
+) -> tuple[LabelledCloud, int]:
+    """Moves points to the vertebra they clearly lie on; returns the cloud and how many changed."""
+    dist = np.stack([targets[lv].match(cloud.points, poses[lv])[0] for lv in levels], axis=1)
+    nearest = np.argmin(dist, axis=1)
+    best = dist[np.arange(len(dist)), nearest]
+    labels = cloud.labels.copy()
+    labelled = labels != UNLABELLED
+    own = np.where(labelled, dist[np.arange(len(dist)), np.clip(labels - 1, 0, len(levels) - 1)], np.inf)
+    move = labelled & (labels <= len(levels)) & (own - best > margin)
+    assign = ~labelled & (best < assign_distance)
+    labels[move | assign] = nearest[move | assign] + 1
+    return LabelledCloud(cloud.points, labels), int(move.sum() + assign.sum())
+
+
+def register(
+    model: SpineModel,
+    cloud: LabelledCloud,
+    direction: str,
+    params: RegistrationParams | None = None,
+    initial_offset: np.ndarray | None = None,
+    view_dir: np.ndarray | None = None,
+) -> RegistrationResult:
+    """Registers the neutral model to a cloud taken at the maximal bend of `direction`."""
+    params = params or RegistrationParams()
+    if direction not in BEND_DIRECTIONS:
+        raise ConfigError(f"unknown bend direction {direction!r}; expected one of {list(BEND_DIRECTIONS)}")
+    view = model.axes.anterior if view_dir is None else np.asarray(view_dir, dtype=float)
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+    cloud = cloud.voxel_downsample(params.voxel)
+    targets = {lv: SurfaceTarget(*model.surface_samples(lv, params.sample_spacing)) for lv in model.levels}
+    seen = {lv: visible_target(model, lv, view, params.sample_spacing) for lv in model.levels}
+    timings["prepare"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    by_level = split_by_level(cloud, model.levels)
+    E, chain_report = correct_chain(model, seen[model.fixed], by_level[model.fixed], params.chain)
+    cloud = cloud.transformed(inv(E))
+    by_level = split_by_level(cloud, model.levels)
+    timings["chain"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    kin0 = initial_model(model, direction, params.max_bend.get(direction, np.radians(20.0)))
+    s, x6, coarse_report = coarse_align(kin0, seen, by_level, params.coarse, initial_offset)
+    coarse = kinematic_poses(kin0, s, x6)
+    cloud, moved = relabel(
+        cloud, model.levels, targets, coarse, params.relabel_margin, params.assign_distance
+    )
+    by_level = split_by_level(cloud, model.levels)
+    timings["coarse"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    poses, icp_reports = {model.fixed: model.T_C_L0[model.fixed].copy()}, {}
+    for lv in model.levels[:-1]:
+        poses[lv], icp_reports[lv] = constrained_icp(
+            seen[lv], by_level[lv], coarse[lv], kin0.u, kin0.v, params.icp
+        )
+    timings["icp"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    kin, fit_report = fit_kinematic_model(kin0, poses, targets, by_level, view, params.fit)
+    timings["fit"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    quality = {}
+    for lv in model.levels:
+        samples, normals = model.samples_C(lv, poses[lv], params.sample_spacing)
+        quality[lv] = surface_agreement(by_level[lv], samples, normals, view)
+    timings["quality"] = time.perf_counter() - clock
+    timings["total"] = sum(timings.values())
+    reports = {
+        "chain": chain_report,
+        "coarse": {**coarse_report, "relabelled": moved, "x6": x6.tolist()},
+        "icp": icp_reports,
+        "fit": fit_report,
+    }
+    return RegistrationResult(
+        direction=direction,
+        poses=poses,
+        coarse_poses=coarse,
+        kinematic_model=kin,
+        chain_correction=E,
+        cloud=cloud,
+        quality=quality,
+        coarse_s=s,
+        timings_s=timings,
+        reports=reports,
+    )
