@@ -18,6 +18,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Generic, TypeVar
 
 import zenoh
@@ -55,23 +56,33 @@ def free_port() -> int:
 
 
 def zenoh_config(settings: ZenohSettings, listen: list[str], connect: list[str]) -> zenoh.Config:
+    """The Zenoh config of a session: from `config_file` if given, else built; `overrides` last."""
     if settings.config_file is not None:
         try:
-            return zenoh.Config.from_file(str(settings.config_file))
+            conf = zenoh.Config.from_file(str(settings.config_file))
         except Exception as err:  # zenoh raises its own ZError with the parser's message
             raise BusError(f"{settings.config_file}: cannot load Zenoh config: {err}") from err
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(settings.mode))
-    conf.insert_json5("listen/endpoints", json.dumps(listen))
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(settings.mode))
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    for path, value in settings.overrides.items():
+        try:
+            conf.insert_json5(path, json.dumps(value))
+        except Exception as err:
+            raise BusError(f"Zenoh config override {path}={value!r} refused: {err}") from err
     return conf
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:
     """Opens a session: binds the hub if it is free, else joins it from an ephemeral loopback port."""
     if settings.config_file is not None:
-        return zenoh.open(zenoh_config(settings, [], []))
+        try:
+            return zenoh.open(zenoh_config(settings, [], []))
+        except zenoh.ZError as err:
+            raise BusError(f"cannot open a Zenoh session with {settings.config_file}: {err}") from err
     extra = [e for e in settings.connect if e != settings.hub]
     if settings.mode == "peer":
         try:
@@ -442,3 +453,13 @@ class _Stopper:
                     self.pending.put_nowait(None)
                 except queue.Full:  # workers are daemons; they end with the process
                     break
+
+
+def open_router(config_file: Path, overrides: dict | None = None) -> zenoh.Session:
+    """A Zenoh router session from a config file (the project's stand-in for `zenohd`)."""
+    settings = ZenohSettings(config_file=config_file, overrides=overrides or {})
+    conf = zenoh_config(settings, [], [])
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as err:
+        raise BusError(f"cannot start the Zenoh router from {config_file}: {err}") from err

@@ -34,6 +34,7 @@ class ZenohSettings(Section):
     """
 
     config_file: Path | None = None
+    overrides: dict[str, Any] = Field(default_factory=dict)  # Zenoh config paths → values, applied last
     mode: Literal["peer", "client"] = "peer"
     hub: str = "tcp/127.0.0.1:7447"
     connect: list[str] = Field(default_factory=list)

@@ -132,6 +132,21 @@ def register(groups) -> None:
                     if deadline is not None and time.monotonic() > deadline:
                         break
 
+    @app.command()
+    def router(
+        zenoh: Path = typer.Option(..., "--zenoh", help="Router config, e.g. configs/zenoh-remote.json5."),
+        duration: float = typer.Option(None, "--duration", help="Stop after this many seconds."),
+    ) -> None:
+        """Run the rig's Zenoh router (TLS, passwords, access control) for remote stations."""
+        from spinemotion.bus import open_router
+
+        session = open_router(zenoh)
+        log.info("router %s up with %s (Ctrl-C to stop)", session.zid(), zenoh)
+        try:
+            _wait_for_interrupt(duration)
+        finally:
+            session.close()
+
     @groups.bench.command("bus")
     def bench_bus(
         json_out: Path = typer.Option(None, "--json", help="Also write the result here."),
