@@ -11,7 +11,7 @@ from typing import Any
 
 from spinemotion.config import RigConfig
 
-BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 5.0)
+BACKOFF_S = (0.2, 0.5, 1.0, 2.0)
 
 
 def node_args(config: RigConfig, name: str) -> dict[str, Any]:
@@ -20,7 +20,7 @@ def node_args(config: RigConfig, name: str) -> dict[str, Any]:
 
 
 class Backoff:
-    """Delays between attempts to reopen a device: 0.2 s growing to 5 s, reset on success."""
+    """Delays between attempts to reopen a device: 0.2 s growing to 2 s, reset on success."""
 
     def __init__(self, steps: tuple[float, ...] = BACKOFF_S) -> None:
         self.steps = steps

@@ -53,12 +53,12 @@ def _R(columns: list[list[float]]) -> np.ndarray:
 
 @dataclass
 class RigTruth:
-    """True geometry of the mock rig (metres). Defaults: the tracker 1.4 m in front of the robot,
+    """True geometry of the mock rig (metres). Defaults: the tracker 1.4 m in front of the robot, 0.35 m up,
     looking along +y_R; the phantom prone on the table, posterior side up (+z_R), superior along +y_R;
     the probe along the flange z axis with its face 0.15 m from the flange."""
 
     T_O_R: np.ndarray = field(default_factory=lambda: inv(make_T(
-        _R([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), [0.55, -1.4, 0.6])))
+        _R([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), [0.55, -1.4, 0.35])))
     T_R_P: np.ndarray = field(default_factory=lambda: make_T(   # axes as mock_hw.phantom places it
         np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]]), [0.6, -0.11, 0.06]))
     T_F_Mp: np.ndarray = field(default_factory=lambda: make_T(t=[0.0, 0.06, 0.08]))   # probe marker

@@ -24,6 +24,7 @@ Frame = tuple[int, bytes]                 # (arbitration id, data); error frames
 ERROR_FRAME = -1                          # marker id: data holds the error class as 4 bytes BE
 GAUGE_FAULT_EMCY = 0x5000                 # CANopen EMCY "device hardware" error code
 MAX_CATCH_UP = 100                        # ticks the loop emits at once after falling behind
+TARE_SAMPLES = 32
 
 
 @dataclass
@@ -128,7 +129,8 @@ class FtSensorModel:
         expected = protocol.tare_request(self.node_id)[1]
         if data[:5] != expected[:5]:
             return protocol.tare_reply(self.node_id, abort_code=0x06020000)  # object does not exist
-        self._bias = self._raw()  # the present load becomes zero
+        # the present load becomes zero, averaged over 32 readings as sensors do
+        self._bias = np.mean([self._raw() for _ in range(TARE_SAMPLES)], axis=0)
         self._tared = True
         self.counters.tares += 1
         return protocol.tare_reply(self.node_id)

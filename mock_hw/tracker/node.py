@@ -23,13 +23,19 @@ from spinemotion.config import RigConfig
 log = logging.getLogger(__name__)
 
 
-def markers_for(config: RigConfig, world: WorldView, truth: RigTruth) -> list[Marker]:
+def markers_for(config: RigConfig, world: WorldView, truth: RigTruth,
+                placed: threading.Event | None = None) -> list[Marker]:
+    """The probe marker follows the flange; the reference marker is seen once `placed` is set
+    (the phantom's placement is computed in the background, so the tracker answers at once)."""
+
     def probe_pose() -> np.ndarray | None:
         probe = world.probe_state()
         return None if probe is None else truth.T_O_probe_marker(probe.T_R_F)
 
-    reference = truth.T_O_reference_marker()
-    poses = {"probe": probe_pose, "reference": lambda: reference}
+    def reference_pose() -> np.ndarray | None:
+        return truth.T_O_reference_marker() if placed is None or placed.is_set() else None
+
+    poses = {"probe": probe_pose, "reference": reference_pose}
     return [Marker(tool.name, f"{i + 1:02X}", f"SM-{tool.name.upper()}", poses.get(tool.name, lambda: None))
             for i, tool in enumerate(config.tracker.tools)]
 
@@ -51,11 +57,18 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     args = node_args(config, name)
     fields = {f.name for f in dataclasses.fields(TrackerFaults)}
     faults = TrackerFaults(**{k: v for k, v in args.items() if k in fields})
-    truth = truth_for(config)
+    truth, placed = RigTruth(), threading.Event()
+
+    def place_phantom() -> None:
+        truth.T_R_P = truth_for(config).T_R_P
+        placed.set()
+
+    threading.Thread(target=place_phantom, name="phantom-placement", daemon=True).start()
     with NodeRuntime(config, name) as runtime:
         world = BusWorld(runtime.bus)
         rate = float(args.get("camera_rate_hz", 60.0))
-        emulator = NdiEmulator(markers_for(config, world, truth), faults, rate, seed=config.phantom.seed)
+        markers = markers_for(config, world, truth, placed)
+        emulator = NdiEmulator(markers, faults, rate, seed=config.phantom.seed)
         runtime._extra_counters = emulator.counters.as_dict
         with serve(emulator, config.tracker.url) as server:
             log.info("%s: NDI emulator on %s", name, server.url)

@@ -51,8 +51,9 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     args = node_args(config, name)
     fields = {f.name for f in dataclasses.fields(UsFaults)}
     faults = UsFaults(**{k: v for k, v in args.items() if k in fields})
-    truth = truth_for(config)
-    source = image_source(config, truth, str(args.get("source", "bmode")))
+    kind = str(args.get("source", "bmode"))
+    truth = truth_for(config) if kind == "bmode" else RigTruth()  # the plane needs no phantom
+    source = image_source(config, truth, kind)
     roi = tuple(config.us.roi) if config.us.roi else None
     screen = Screen(tuple(args.get("screen_size", (640, 480))), roi) if roi else Screen()
     http_port, igtl_port = ports(config, args)
