@@ -96,6 +96,19 @@ def register(groups) -> None:
             sent = replay_recording(bus, recording, rate, on_message=lambda _msg: bar.advance(task))
         log.info("replayed %d messages from %s", sent, recording)
 
+    @app.command()
+    def recover(
+        source: Path = typer.Argument(..., help="Damaged or unfinished MCAP (e.g. after a crash)."),
+        out: Path = typer.Argument(..., help="Where to write the recovered recording."),
+    ) -> None:
+        """Recover every message a damaged recording still holds into a sound MCAP file."""
+        from spinemotion.recording import recover as recover_recording
+
+        report = recover_recording(source, out)
+        state = "complete" if report.complete else f"unfinished ({report.error or 'no summary'})"
+        log.info("%s: %s; %d messages on %d channels written to %s",
+                 source, state, report.messages, report.channels, report.out)
+
     @app.command("config")
     def config_check(config: Path = typer.Argument(None, help="Rig config YAML to check.")) -> None:
         """Validate a rig config and print it as it will be used (defaults filled in)."""

@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import FileDescriptor
@@ -68,6 +69,31 @@ def unused_path(path: Path) -> Path:
     return candidate
 
 
+class _WriteThrough:
+    """A file whose every write reaches the kernel at once, so a finished chunk survives SIGKILL.
+
+    The MCAP writer keeps the open chunk in memory and writes each finished chunk in a few calls;
+    flushing those (it would wrap a raw file in its own buffer) bounds a crash's loss to the open chunk.
+    """
+
+    def __init__(self, file: BinaryIO) -> None:
+        self._file = file
+
+    def write(self, data: bytes) -> int:
+        written = self._file.write(data)
+        self._file.flush()
+        return written
+
+    def tell(self) -> int:
+        return self._file.tell()
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
 class McapSink:
     """Writes raw samples to one MCAP file; registers each schema and channel on first sight.
 
@@ -79,7 +105,7 @@ class McapSink:
         self.path = unused_path(path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "xb")  # noqa: SIM115  (closed in close())
+            self._file = _WriteThrough(open(self.path, "xb"))  # noqa: SIM115  (closed in close())
         except OSError as err:
             raise RecordingError(f"{self.path}: cannot open for recording: {err.strerror or err}") from err
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
@@ -221,6 +247,55 @@ def message_count(path: Path) -> int | None:
     except Exception:  # no summary or a damaged file: the caller reads the messages instead
         return None
     return summary.statistics.message_count if summary and summary.statistics else None
+
+
+@dataclass
+class RecoveryReport:
+    source: Path
+    out: Path
+    messages: int
+    channels: int
+    complete: bool          # the source had its summary (it was closed properly)
+    error: str              # why reading stopped early, if it did
+
+
+def recover(source: Path, out: Path) -> RecoveryReport:
+    """Copies every message that a damaged or unfinished recording still holds into a sound file.
+
+    A recorder killed mid-session leaves complete chunks followed by a torn one and no summary; the
+    streaming reader walks the records in file order (decompressing chunks) until the tear, and the
+    copy gets a proper summary so any MCAP tool opens it.
+    """
+    from mcap.records import Channel, Footer, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    try:
+        stream = open(source, "rb")  # noqa: SIM115  (closed below)
+    except OSError as err:
+        raise RecordingError(f"{source}: cannot open recording: {err.strerror or err}") from err
+    sink = McapSink(out)
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    complete, error = False, ""
+    try:
+        for record in StreamReader(stream, validate_crcs=True).records:
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message) and record.channel_id in channels:
+                channel = channels[record.channel_id]
+                schema = schemas.get(channel.schema_id)
+                sink.write(RawSample(channel.topic, record.data, schema.name if schema else None,
+                                     record.log_time), publish_ns=record.publish_time)
+            elif isinstance(record, Footer):
+                complete = True
+    except Exception as err:  # McapError, EOFError, struct.error, or a decompressor's error at the tear
+        error = f"{type(err).__name__}: {err}"
+    finally:
+        stream.close()
+        sink.close()
+    return RecoveryReport(source, sink.path, sink.messages, len(channels), complete, error)
 
 
 def replay(bus: Bus, path: Path, rate: float = 1.0, stop: threading.Event | None = None,
