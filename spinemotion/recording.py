@@ -18,8 +18,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
-from google.protobuf import descriptor_pb2
-from google.protobuf.descriptor import FileDescriptor
 from google.protobuf.message import DecodeError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
@@ -28,7 +26,7 @@ from spinemotion.bus import Bus, RawSample
 from spinemotion.config import RigConfig
 from spinemotion.errors import BusError, SpinemotionError
 from spinemotion.foxglove_view import companion
-from spinemotion.msgs import MESSAGE_TYPES
+from spinemotion.msgs import MESSAGE_TYPES, descriptor_set
 
 log = logging.getLogger(__name__)
 
@@ -38,25 +36,6 @@ FOXGLOVE_TOPIC = "/foxglove"
 
 class RecordingError(SpinemotionError):
     """A recording cannot be written or read (path, disk, corrupt file)."""
-
-
-def file_descriptor_set(full_name: str) -> bytes:
-    """The FileDescriptorSet of a message and every file it imports, as MCAP's protobuf profile wants."""
-    msg_type = MESSAGE_TYPES[full_name]
-    fds = descriptor_pb2.FileDescriptorSet()
-    seen: set[str] = set()
-
-    def add(fd: FileDescriptor) -> None:
-        if fd.name in seen:
-            return
-        seen.add(fd.name)
-        for dep in fd.dependencies:
-            add(dep)
-        proto = fds.file.add()
-        fd.CopyToProto(proto)
-
-    add(msg_type.DESCRIPTOR.file)
-    return fds.SerializeToString()
 
 
 def unused_path(path: Path) -> Path:
@@ -119,7 +98,7 @@ class McapSink:
         if schema not in self._schemas:
             if schema in MESSAGE_TYPES:
                 self._schemas[schema] = self._writer.register_schema(
-                    name=schema, encoding="protobuf", data=file_descriptor_set(schema)
+                    name=schema, encoding="protobuf", data=descriptor_set(schema)
                 )
             else:
                 if schema is not None:

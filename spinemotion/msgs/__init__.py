@@ -6,6 +6,8 @@ its class, so that a recorder or monitor can decode any payload whose schema nam
 
 from __future__ import annotations
 
+from google.protobuf import descriptor_pb2
+from google.protobuf.descriptor import FileDescriptor
 from google.protobuf.message import Message
 
 from spinemotion.msgs.common_pb2 import Pose, Quaternion, Vector3
@@ -51,6 +53,7 @@ __all__ = [
     "VertebraPose",
     "VertebraPoses",
     "Wrench",
+    "descriptor_set",
     "message_type",
 ]
 
@@ -79,3 +82,19 @@ def message_type(full_name: str) -> type[Message]:
         return MESSAGE_TYPES[full_name]
     except KeyError:
         raise KeyError(f"unknown message schema {full_name!r}") from None
+
+
+def descriptor_set(full_name: str) -> bytes:
+    """The FileDescriptorSet of a message and every file it imports (MCAP's and Foxglove's schema data)."""
+    fds = descriptor_pb2.FileDescriptorSet()
+    seen: set[str] = set()
+
+    def add(fd: FileDescriptor) -> None:
+        if fd.name not in seen:
+            seen.add(fd.name)
+            for dep in fd.dependencies:
+                add(dep)
+            fd.CopyToProto(fds.file.add())
+
+    add(message_type(full_name).DESCRIPTOR.file)
+    return fds.SerializeToString()
