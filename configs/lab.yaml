@@ -10,6 +10,14 @@ zenoh:
 nodes:
   - name: recorder
     args: {out: runs/lab/session.mcap}
+  - name: us
+    restart: on-failure
+  - name: tracker
+    restart: on-failure
+    args: {reply_format: bx, timeout_s: 0.5}
+  - name: ft
+    restart: on-failure
+    args: {tare_on_start: false}  # tare from the scan protocol (ft/cmd/tare) with the probe in the air
 
 robot:
   controller_host: 172.31.1.147  # KUKA Sunrise cabinet, KONI port

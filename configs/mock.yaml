@@ -11,6 +11,21 @@ zenoh:
 nodes:
   - name: recorder
     args: {out: runs/mock/session.mcap}
+  # device emulators (mock_hw) and the drivers that talk to them over the real protocols
+  - name: mock_us                # US machine: MJPEG on us.url's port, OpenIGTLink on igtl_port
+    args: {source: bmode, igtl_port: 18944, screen_size: [640, 480]}
+  - name: mock_tracker           # NDI Polaris on a pty (symlinked at tracker.url)
+    args: {noise_m: 0.00015, noise_rad: 0.0003, occlusion_rate_hz: 0.0}
+  - name: mock_ft                # CAN F/T sensor behind socketcand on ft.port
+    args: {noise_N: 0.02, noise_Nm: 0.0005}
+  - name: us
+    restart: on-failure
+  - name: tracker
+    restart: on-failure
+    args: {reply_format: bx}
+  - name: ft
+    restart: on-failure
+    args: {tare_on_start: true}
 
 robot:
   controller_host: 127.0.0.1     # the robot emulator
@@ -20,12 +35,13 @@ robot:
   state_decimation: 10
 
 us:
-  url: http://127.0.0.1:8090/stream.mjpg
+  url: http://127.0.0.1:8090/stream.mjpg   # or igtl://127.0.0.1:18944 (then drop the roi)
+  roi: [192, 112, 256, 256]       # where the emulated machine draws the B-mode image on its screen
   spacing: [0.00015, 0.00025]
   expected_rate_hz: 30
 
 tracker:
-  url: socket://127.0.0.1:8765
+  url: /tmp/spinemotion-mock/ndi-tracker   # the emulator's pty; socket://127.0.0.1:8765 for Vega-style TCP
   rate_hz: 50
   tools:
     - {name: probe}

@@ -51,11 +51,27 @@ def _R(columns: list[list[float]]) -> np.ndarray:
     return np.array(columns, dtype=float).T
 
 
+def _probe_face_F() -> np.ndarray:
+    """Centre of the probe face in F: the robot model's probe tool frame, when control is there."""
+    try:
+        from spinemotion.control.kinematics.model import default_T_F_probe
+
+        return default_T_F_probe()[:3, 3].copy()
+    except ImportError:
+        return np.array([0.0, 0.0, 0.20])
+
+
+def image_frame_in_flange(width_m: float) -> np.ndarray:
+    """T_F_U of a linear probe `width_m` wide on the probe face: x_U along x_F, depth along z_F."""
+    face = _probe_face_F()
+    return make_T(_R([[1, 0, 0], [0, 0, 1], [0, -1, 0]]), face + np.array([-width_m / 2, 0.0, 0.0]))
+
+
 @dataclass
 class RigTruth:
     """True geometry of the mock rig (metres). Defaults: the tracker 1.4 m in front of the robot, 0.35 m up,
     looking along +y_R; the phantom prone on the table, posterior side up (+z_R), superior along +y_R;
-    the probe along the flange z axis with its face 0.15 m from the flange."""
+    the probe along the flange z axis, its face where the robot model puts it (0.20 m)."""
 
     T_O_R: np.ndarray = field(default_factory=lambda: inv(make_T(
         _R([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), [0.55, -1.4, 0.35])))
@@ -64,10 +80,9 @@ class RigTruth:
     T_F_Mp: np.ndarray = field(default_factory=lambda: make_T(t=[0.0, 0.06, 0.08]))   # probe marker
     T_P_Mr: np.ndarray = field(default_factory=lambda: make_T(t=[-0.02, 0.0, -0.12]))  # reference marker
     T_F_S: np.ndarray = field(default_factory=lambda: make_T(t=[0.0, 0.0, 0.01]))     # F/T sensor
-    probe_face_F: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.15]))
+    probe_face_F: np.ndarray = field(default_factory=lambda: _probe_face_F())
     # Image frame U: origin at the top-left pixel of a 48 mm wide image, x along x_F, depth along z_F.
-    T_F_U: np.ndarray = field(default_factory=lambda: make_T(
-        _R([[1, 0, 0], [0, 0, 1], [0, -1, 0]]), [-0.024, 0.0, 0.15]))
+    T_F_U: np.ndarray = field(default_factory=lambda: image_frame_in_flange(0.048))
 
     def T_O_probe_marker(self, T_R_F: np.ndarray) -> np.ndarray:
         return self.T_O_R @ T_R_F @ self.T_F_Mp

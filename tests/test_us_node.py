@@ -53,17 +53,17 @@ def test_frames_reach_us_frame(rig_config, scheme):
             assert wait_for(lambda: len(frames) > 3, 20.0), "no us/frame within 20 s"
             dark = frames[-1][1]
             sim.put(SimProbeState(stamp_ns=time.time_ns(), in_contact=True, contact_force=Vector3(z=5.0),
-                                  T_R_F=Pose(position=Vector3(x=0.6, z=0.3), orientation=Quaternion(x=1.0))))
+                                  T_R_F=Pose(position=Vector3(x=0.6, z=0.35), orientation=Quaternion(x=1.0))))
             start = len(frames)
             time.sleep(1.0)
             got = frames[start:]
     assert 20 <= len(got) <= 36
     received_ns, last = got[-1]
     image = np.frombuffer(last.data, np.uint8).reshape(last.height, last.width)
-    assert (last.width, last.height) == (320, 240)
+    assert (last.width, last.height) == ((320, 240) if scheme == "http" else (256, 256))
     assert (last.spacing_x, last.spacing_y) == pytest.approx((0.15e-3, 0.25e-3))
     assert 0 < received_ns - decode_stamp_strip(image) < 150e6  # render -> on the bus
-    assert image[16:].mean() > 3 * np.frombuffer(dark.data, np.uint8)[16 * 320:].mean()  # contact: echoes
+    assert image[16:].mean() > 3 * np.frombuffer(dark.data, np.uint8)[16 * dark.width:].mean()  # contact: echoes
     counters = [m.frame_counter for _, m in got]
     assert counters == list(range(counters[0], counters[0] + len(got)))
     assert sum(m.dropped for _, m in got) <= 1

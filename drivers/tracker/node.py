@@ -53,7 +53,8 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
             tracker = state["tracker"]
             if tracker is None:
                 try:
-                    state["tracker"] = open_tracker(config.tracker, **options)
+                    base_dir = config.source.parent if config.source else None
+                    state["tracker"] = open_tracker(config.tracker, base_dir, **options)
                     backoff.reset()
                 except SpinemotionError as err:
                     runtime.status, runtime.message = "error", str(err)

@@ -13,7 +13,7 @@ import logging
 from typing import Protocol
 
 import numpy as np
-from spinemotion.mock_hw.device_world import PhantomTruth, ProbeTruth, RigTruth
+from spinemotion.mock_hw.device_world import PhantomTruth, ProbeTruth, RigTruth, image_frame_in_flange
 
 from spinemotion.geometry import inv, transform_points
 
@@ -71,17 +71,25 @@ class BModeSource:
     The phantom is rebuilt from (anatomy, seed) of `sim/phantom`, as every process does; its poses
     follow the published direction and fraction."""
 
-    def __init__(self, truth: RigTruth, anatomy: str = "procedural", seed: int = 0, **simulator_args) -> None:
-        from spinemotion.mock_hw.bmode import BModeSimulator
+    def __init__(self, truth: RigTruth, anatomy: str = "procedural", seed: int = 0,
+                 spacing: tuple[float, float] = (0.15e-3, 0.25e-3),
+                 size: tuple[int, int] = (256, 256)) -> None:
+        from spinemotion.mock_hw.bmode import BModeSimulator, ProbeParams
         from spinemotion.mock_hw.phantom import Phantom, make_anatomy
+
+        # the machine's imaging settings: the configured spacing is then the true one
+        width, height = size
+        probe = ProbeParams(columns=width, rows=height, width_m=spacing[0] * width,
+                            depth_m=spacing[1] * height)
 
         self.truth = truth
         self._key = (anatomy, seed)
         self.phantom = Phantom(make_anatomy(anatomy, seed), seed=seed)
         self.truth.T_R_P = self.phantom.T_R_P
-        self.simulator = BModeSimulator(self.phantom, **simulator_args)
-        self.width, self.height = self.simulator.width, self.simulator.height
-        self.spacing = tuple(self.simulator.spacing)
+        self.simulator = BModeSimulator(self.phantom, probe, seed=seed)
+        self.height, self.width = self.simulator.probe.rows, self.simulator.probe.columns
+        self.spacing = self.simulator.probe.spacing_m
+        self.truth.T_F_U = image_frame_in_flange(self.simulator.probe.width_m)
 
     def render(self, probe: ProbeTruth | None, phantom: PhantomTruth | None) -> np.ndarray:
         if probe is None:
@@ -92,5 +100,5 @@ class BModeSource:
         poses = (self.phantom.pose_at(phantom.direction, phantom.fraction)
                  if phantom is not None and phantom.direction != "neutral" else self.phantom.neutral())
         T_P_U = inv(self.phantom.T_R_P) @ probe.T_R_F @ self.truth.T_F_U
-        image = self.simulator.render(T_P_U, poses)
-        return getattr(image, "image", image)
+        image, _label = self.simulator.render(T_P_U, poses)
+        return image

@@ -13,7 +13,7 @@ import logging
 import threading
 from urllib.parse import urlparse
 
-from spinemotion.mock_hw.device_world import BusWorld, RigTruth, truth_for
+from spinemotion.mock_hw.device_world import BusWorld, RigTruth, image_frame_in_flange, truth_for
 from spinemotion.mock_hw.us.emulator import Screen, UsEmulator, UsFaults
 from spinemotion.mock_hw.us.image_source import ImageSource, PlaneSource
 from spinemotion.mock_hw.us.servers import IgtlServer, MjpegServer
@@ -24,14 +24,18 @@ log = logging.getLogger(__name__)
 
 
 def image_source(config: RigConfig, truth: RigTruth, kind: str) -> ImageSource:
+    """The B-mode image is as large as the configured ROI (256 x 256 without one)."""
+    width, height = (config.us.roi[2], config.us.roi[3]) if config.us.roi else (256, 256)
+    spacing = tuple(config.us.spacing)
     if kind == "bmode":
         try:
             from spinemotion.mock_hw.us.image_source import BModeSource
 
-            return BModeSource(truth, config.phantom.anatomy, config.phantom.seed)
+            return BModeSource(truth, config.phantom.anatomy, config.phantom.seed, spacing, (width, height))
         except ImportError as err:
             log.warning("B-mode simulator unavailable (%s); using the plane stand-in", err)
-    return PlaneSource(truth, spacing=tuple(config.us.spacing), seed=config.phantom.seed)
+    truth.T_F_U = image_frame_in_flange(width * spacing[0])
+    return PlaneSource(truth, width, height, spacing, seed=config.phantom.seed)
 
 
 def ports(config: RigConfig, args: dict) -> tuple[int | None, int]:
