@@ -309,13 +309,15 @@ class Bus:
         reply_type: type[Rep],
         handler: Callable[[Req], Rep],
         workers: int = 1,
+        node: str | None = None,
     ) -> None:
-        """Serves `…/<this node>/cmd/<verb>` in worker threads (a handler may block until done).
+        """Serves `…/<node>/cmd/<verb>` (this bus's node by default) in worker threads; a handler may
+        block until its command is done.
 
         A handler raising CommandRejected answers a CommandReply with accepted=False and the reason
         (when that is the reply type); any other exception answers a Zenoh error with its message.
         """
-        key = self.keys.command_key(self.node, verb)
+        key = self.keys.command_key(node or self.node, verb)
         pending: queue.Queue[zenoh.Query | None] = queue.Queue(maxsize=64)
 
         def on_query(query: zenoh.Query) -> None:

@@ -20,6 +20,7 @@ NodeMain = Callable[[RigConfig, str, threading.Event], None]
 NODES: dict[str, str] = {
     "recorder": "spinemotion.recording:run_node",
     "foxglove": "spinemotion.foxglove_bridge:run_node",
+    "mock_phantom": "spinemotion.mock_hw.phantom_node:run",
     "us": "spinemotion.drivers.us.node:run",
     "tracker": "spinemotion.drivers.tracker.node:run",
     "ft": "spinemotion.drivers.ft.node:run",
