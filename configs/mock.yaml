@@ -12,6 +12,7 @@ nodes:
   - name: recorder
     args: {out: runs/mock/session.mcap}
   # device emulators (mock_hw) and the drivers that talk to them over the real protocols
+  - name: mock_phantom           # owns the phantom's bend (sim/phantom, sim/cmd/bend)
   - name: mock_us                # US machine: MJPEG on us.url's port, OpenIGTLink on igtl_port
     args: {source: bmode, igtl_port: 18944, screen_size: [640, 480]}
   - name: mock_tracker           # NDI Polaris on a pty (symlinked at tracker.url)
