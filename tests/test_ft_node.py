@@ -9,11 +9,11 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
-from spinemotion.drivers.ft.node import run as run_ft
-from spinemotion.mock_hw.ft.node import run as run_mock_ft
 
 from spinemotion.bus import Bus, free_port
 from spinemotion.config import FtConfig, NodeSpec
+from spinemotion.drivers.ft.node import run as run_ft
+from spinemotion.mock_hw.ft.node import run as run_mock_ft
 from spinemotion.msgs import CommandReply, Pose, Quaternion, SimpleRequest, SimProbeState, Vector3, Wrench
 
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from spinemotion.drivers.ft import protocol
-from spinemotion.mock_hw.ft.socketcand import format_frame, parse_send
 
+from spinemotion.drivers.ft import protocol
 from spinemotion.errors import ProtocolError
+from spinemotion.mock_hw.ft.socketcand import format_frame, parse_send
 
 
 def test_pdo_layout_on_bytes():

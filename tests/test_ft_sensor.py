@@ -11,14 +11,14 @@ import uuid
 import can
 import numpy as np
 import pytest
+
 from spinemotion.drivers.ft.can_sensor import CanBusOff, CanFtSensor
 from spinemotion.drivers.ft.opener import can_bus_factory
 from spinemotion.drivers.ft.protocol import Status
-from spinemotion.mock_hw.ft.emulator import FtFaults, FtSensorModel, PythonCanTransport, wrench_in_sensor
-from spinemotion.mock_hw.ft.socketcand import SocketcandServer
-
 from spinemotion.errors import ConfigError, DeviceTimeoutError, DeviceUnavailableError
 from spinemotion.geometry import from_rotvec, make_T
+from spinemotion.mock_hw.ft.emulator import FtFaults, FtSensorModel, PythonCanTransport, wrench_in_sensor
+from spinemotion.mock_hw.ft.socketcand import SocketcandServer
 
 FORCE = np.array([0.4, -1.25, 6.5])
 TORQUE = np.array([0.012, -0.034, 0.0021])

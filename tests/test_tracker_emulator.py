@@ -8,14 +8,14 @@ import time
 import numpy as np
 import pytest
 import serial
+
 from spinemotion.drivers.tracker import protocol
 from spinemotion.drivers.tracker.base import ToolState
 from spinemotion.drivers.tracker.ndi import NdiTracker, ToolSpec
-from spinemotion.mock_hw.tracker.emulator import Marker, NdiEmulator, TrackerFaults
-from spinemotion.mock_hw.tracker.servers import PtyServer, TcpServer
-
 from spinemotion.errors import DeviceInitError, DeviceTimeoutError, DeviceUnavailableError, ProtocolError
 from spinemotion.geometry import from_rotvec, make_T
+from spinemotion.mock_hw.tracker.emulator import Marker, NdiEmulator, TrackerFaults
+from spinemotion.mock_hw.tracker.servers import PtyServer, TcpServer
 
 T_PROBE = from_rotvec([0.1, -0.2, 0.3], [0.1, 0.02, 1.5])
 T_REF = make_T(t=[-0.1, 0.05, 1.4])

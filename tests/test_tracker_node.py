@@ -8,13 +8,13 @@ import time
 from contextlib import contextmanager
 
 import numpy as np
-from spinemotion.drivers.tracker.node import run as run_tracker
-from spinemotion.mock_hw.device_world import RigTruth
-from spinemotion.mock_hw.tracker.node import run as run_mock_tracker
 
 from spinemotion.bus import Bus
 from spinemotion.config import NodeSpec, TrackerConfig, TrackerTool
+from spinemotion.drivers.tracker.node import run as run_tracker
 from spinemotion.geometry import from_quat, from_rotvec, to_quat
+from spinemotion.mock_hw.device_world import RigTruth
+from spinemotion.mock_hw.tracker.node import run as run_mock_tracker
 from spinemotion.msgs import Pose, Quaternion, SimProbeState, ToolStatus, TrackerTools, Vector3
 
 

@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
+
 from spinemotion.drivers.tracker import protocol
 from spinemotion.drivers.tracker.base import ToolState
-
 from spinemotion.errors import ProtocolError
 
 

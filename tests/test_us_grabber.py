@@ -7,15 +7,15 @@ import time
 
 import numpy as np
 import pytest
+
 from spinemotion.drivers.us.base import DropDetector, crop, to_gray8
 from spinemotion.drivers.us.igtl import IgtlGrabber, parse_igtl_url
 from spinemotion.drivers.us.opencv_capture import OpenCvGrabber
+from spinemotion.errors import ConfigError, DeviceTimeoutError, DeviceUnavailableError, ProtocolError
 from spinemotion.mock_hw.device_world import RigTruth, StaticWorld, resting_probe
 from spinemotion.mock_hw.us.emulator import Screen, UsEmulator, decode_stamp_strip, encode_stamp_strip
 from spinemotion.mock_hw.us.image_source import PlaneSource
 from spinemotion.mock_hw.us.servers import IgtlServer, MjpegServer
-
-from spinemotion.errors import ConfigError, DeviceTimeoutError, DeviceUnavailableError, ProtocolError
 
 ROI = (160, 80, 320, 240)
 SPACING = (0.15e-3, 0.25e-3)

@@ -9,12 +9,12 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
-from spinemotion.drivers.us.node import run as run_us
-from spinemotion.mock_hw.us.emulator import decode_stamp_strip
-from spinemotion.mock_hw.us.node import run as run_mock_us
 
 from spinemotion.bus import Bus, free_port
 from spinemotion.config import NodeSpec, UsConfig
+from spinemotion.drivers.us.node import run as run_us
+from spinemotion.mock_hw.us.emulator import decode_stamp_strip
+from spinemotion.mock_hw.us.node import run as run_mock_us
 from spinemotion.msgs import Pose, Quaternion, SimProbeState, UsFrame, Vector3
 
 
@@ -63,7 +63,8 @@ def test_frames_reach_us_frame(rig_config, scheme):
     assert (last.width, last.height) == ((320, 240) if scheme == "http" else (256, 256))
     assert (last.spacing_x, last.spacing_y) == pytest.approx((0.15e-3, 0.25e-3))
     assert 0 < received_ns - decode_stamp_strip(image) < 150e6  # render -> on the bus
-    assert image[16:].mean() > 3 * np.frombuffer(dark.data, np.uint8)[16 * dark.width:].mean()  # contact: echoes
+    dark_level = np.frombuffer(dark.data, np.uint8)[16 * dark.width:].mean()
+    assert image[16:].mean() > 3 * dark_level  # in contact: speckle and the bone echo
     counters = [m.frame_counter for _, m in got]
     assert counters == list(range(counters[0], counters[0] + len(got)))
     assert sum(m.dropped for _, m in got) <= 1

@@ -17,9 +17,9 @@ from collections import deque
 from collections.abc import Callable
 
 import can
+
 from spinemotion.drivers.ft import protocol
 from spinemotion.drivers.ft.base import ForceTorqueSensor, WrenchSample
-
 from spinemotion.errors import (
     DeviceOperationError,
     DeviceTimeoutError,

@@ -7,11 +7,10 @@ from __future__ import annotations
 import logging
 import threading
 
+from spinemotion.config import RigConfig
 from spinemotion.drivers.device_node import Backoff, node_args
 from spinemotion.drivers.ft.base import ForceTorqueSensor, WrenchSample
 from spinemotion.drivers.ft.opener import open_ft_sensor
-
-from spinemotion.config import RigConfig
 from spinemotion.errors import CommandRejected, SpinemotionError
 from spinemotion.msgs import CommandReply, SimpleRequest, Vector3, Wrench
 

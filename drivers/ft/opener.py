@@ -10,7 +10,6 @@ import socket
 from typing import TYPE_CHECKING
 
 from spinemotion.drivers.ft.can_sensor import CanFtSensor
-
 from spinemotion.errors import ConfigError, DeviceUnavailableError
 
 if TYPE_CHECKING:

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import serial
+
 from spinemotion.drivers.tracker import protocol
 from spinemotion.drivers.tracker.base import ToolPose, Tracker, TrackerFrame
-
 from spinemotion.errors import (
     DeviceInitError,
     DeviceOperationError,

@@ -7,11 +7,10 @@ import logging
 import threading
 import time
 
+from spinemotion.config import RigConfig
 from spinemotion.drivers.device_node import Backoff, node_args
 from spinemotion.drivers.tracker.base import Tracker, TrackerFrame
 from spinemotion.drivers.tracker.opener import open_tracker
-
-from spinemotion.config import RigConfig
 from spinemotion.errors import SpinemotionError
 from spinemotion.geometry import to_quat
 from spinemotion.msgs import Pose, Quaternion, ToolPose, TrackerTools, Vector3

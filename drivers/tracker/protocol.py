@@ -28,8 +28,8 @@ from enum import IntEnum
 
 import crcmod.predefined
 import numpy as np
-from spinemotion.drivers.tracker.base import ToolState
 
+from spinemotion.drivers.tracker.base import ToolState
 from spinemotion.errors import DeviceOperationError, ProtocolError
 from spinemotion.geometry import from_quat
 

@@ -22,8 +22,8 @@ from urllib.parse import urlparse
 
 import numpy as np
 from pyigtl.messages import CRC64, ImageMessage, MessageBase
-from spinemotion.drivers.us.base import FrameGrabber, RawFrame
 
+from spinemotion.drivers.us.base import FrameGrabber, RawFrame
 from spinemotion.errors import ConfigError, DeviceTimeoutError, DeviceUnavailableError
 
 log = logging.getLogger(__name__)

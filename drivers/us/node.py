@@ -5,11 +5,10 @@ from __future__ import annotations
 import logging
 import threading
 
+from spinemotion.config import RigConfig
 from spinemotion.drivers.device_node import Backoff
 from spinemotion.drivers.us.base import FrameGrabber, GrabbedFrame
 from spinemotion.drivers.us.opener import open_grabber
-
-from spinemotion.config import RigConfig
 from spinemotion.errors import SpinemotionError
 from spinemotion.msgs import UsFrame
 

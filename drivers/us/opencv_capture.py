@@ -15,8 +15,8 @@ import time
 from collections import deque
 
 import cv2
-from spinemotion.drivers.us.base import FrameGrabber, RawFrame
 
+from spinemotion.drivers.us.base import FrameGrabber, RawFrame
 from spinemotion.errors import DeviceTimeoutError, DeviceUnavailableError
 
 log = logging.getLogger(__name__)

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+
 from spinemotion.drivers.ft import protocol
 from spinemotion.drivers.ft.protocol import Status
 

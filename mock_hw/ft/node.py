@@ -12,11 +12,11 @@ import logging
 import threading
 
 import numpy as np
+
+from spinemotion.config import RigConfig
 from spinemotion.mock_hw.device_world import BusWorld, RigTruth, WorldView
 from spinemotion.mock_hw.ft.emulator import FtFaults, FtSensorModel, wrench_in_sensor
 from spinemotion.mock_hw.ft.socketcand import SocketcandServer
-
-from spinemotion.config import RigConfig
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +37,6 @@ def wrench_source(world: WorldView, truth: RigTruth):
 
 def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     from spinemotion.drivers.device_node import node_args
-
     from spinemotion.node import NodeRuntime
 
     if config.ft.interface != "socketcand":

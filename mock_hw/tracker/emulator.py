@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
 from spinemotion.drivers.tracker import protocol
 from spinemotion.drivers.tracker.protocol import PortStatus
-
 from spinemotion.errors import ProtocolError
 
 log = logging.getLogger(__name__)

@@ -14,11 +14,11 @@ import threading
 from urllib.parse import urlparse
 
 import numpy as np
+
+from spinemotion.config import RigConfig
 from spinemotion.mock_hw.device_world import BusWorld, RigTruth, WorldView, truth_for
 from spinemotion.mock_hw.tracker.emulator import Marker, NdiEmulator, TrackerFaults
 from spinemotion.mock_hw.tracker.servers import PtyServer, TcpServer
-
-from spinemotion.config import RigConfig
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +51,6 @@ def serve(emulator: NdiEmulator, url: str) -> PtyServer | TcpServer:
 
 def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     from spinemotion.drivers.device_node import node_args
-
     from spinemotion.node import NodeRuntime
 
     args = node_args(config, name)

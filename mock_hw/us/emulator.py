@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+
 from spinemotion.mock_hw.device_world import WorldView
 from spinemotion.mock_hw.us.image_source import ImageSource
 

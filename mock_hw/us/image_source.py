@@ -13,9 +13,9 @@ import logging
 from typing import Protocol
 
 import numpy as np
-from spinemotion.mock_hw.device_world import PhantomTruth, ProbeTruth, RigTruth, image_frame_in_flange
 
 from spinemotion.geometry import inv, transform_points
+from spinemotion.mock_hw.device_world import PhantomTruth, ProbeTruth, RigTruth, image_frame_in_flange
 
 log = logging.getLogger(__name__)
 

@@ -13,12 +13,11 @@ import logging
 import threading
 from urllib.parse import urlparse
 
+from spinemotion.config import RigConfig
 from spinemotion.mock_hw.device_world import BusWorld, RigTruth, image_frame_in_flange, truth_for
 from spinemotion.mock_hw.us.emulator import Screen, UsEmulator, UsFaults
 from spinemotion.mock_hw.us.image_source import ImageSource, PlaneSource
 from spinemotion.mock_hw.us.servers import IgtlServer, MjpegServer
-
-from spinemotion.config import RigConfig
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +48,6 @@ def ports(config: RigConfig, args: dict) -> tuple[int | None, int]:
 
 def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     from spinemotion.drivers.device_node import node_args
-
     from spinemotion.node import NodeRuntime
 
     args = node_args(config, name)

@@ -21,6 +21,7 @@ import threading
 import cv2
 import numpy as np
 from pyigtl.messages import ImageMessage
+
 from spinemotion.mock_hw.us.emulator import FrameHub, RenderedFrame, UsEmulator
 
 log = logging.getLogger(__name__)
