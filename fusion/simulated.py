@@ -248,18 +248,26 @@ def hold_pose_R(phantom, rig: Rig, level: str) -> np.ndarray:
     )
 
 
-def true_in_plane_displacement(
-    phantom, poses_P: dict[str, np.ndarray], rig: Rig, T_R_F: np.ndarray, level: str, slab: float = 1.5e-3
-) -> np.ndarray:
-    """Median in-plane motion (x_U, y_U; m) of the level's bone seen in the held probe's image."""
-    T_P_U = inv(rig.T_R_P) @ T_R_F @ T_F_U_NOMINAL
-    mesh = phantom.anatomy.mesh_in_P(level)
-    pts = np.asarray(mesh.vertices)
-    facing = np.asarray(mesh.vertex_normals)[:, 0] < -0.2
-    q = transform_points(inv(T_P_U), pts)
-    near = facing & (np.abs(q[:, 2]) < slab) & (q[:, 0] > 0) & (q[:, 0] < ProbeGeometry().width)
-    if near.sum() < 5:
-        near = facing & (np.abs(q[:, 2]) < 4 * slab)
-    M = poses_P[level] @ inv(phantom.anatomy.T_P_L0[level])
-    moved = transform_points(inv(T_P_U) @ M, pts[near])
-    return np.median(moved[:, :2] - q[near, :2], axis=0)
+class TrueDisplacement:
+    """Median in-plane motion (x_U, y_U; m) of a level's bone seen in the held probe's image.
+
+    The bone seen is the level's posterior-facing surface within `slab` of the image plane at neutral;
+    each call moves it with the level's true motion and projects it into the (true) image frame.
+    """
+
+    def __init__(self, phantom, rig: Rig, T_R_F: np.ndarray, level: str, slab: float = 1.5e-3) -> None:
+        self.T_U_P = inv(inv(rig.T_R_P) @ T_R_F @ T_F_U_NOMINAL)
+        mesh = phantom.anatomy.mesh_in_P(level)
+        pts = np.asarray(mesh.vertices)
+        facing = np.asarray(mesh.vertex_normals)[:, 0] < -0.2
+        q = transform_points(self.T_U_P, pts)
+        near = facing & (np.abs(q[:, 2]) < slab) & (q[:, 0] > 0) & (q[:, 0] < ProbeGeometry().width)
+        if near.sum() < 5:
+            near = facing & (np.abs(q[:, 2]) < 4 * slab)
+        self.points_P, self.q0 = pts[near], q[near, :2]
+        self.T_L0_P = inv(phantom.anatomy.T_P_L0[level])
+        self.level = level
+
+    def __call__(self, poses_P: dict[str, np.ndarray]) -> np.ndarray:
+        moved = transform_points(self.T_U_P @ poses_P[self.level] @ self.T_L0_P, self.points_P)
+        return np.median(moved[:, :2] - self.q0, axis=0)

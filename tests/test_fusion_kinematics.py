@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+
+from spinemotion.errors import ConfigError
 from spinemotion.fusion.kinematics import KinematicModel, direction_axes, initial_model, linear_attenuation
 from spinemotion.fusion.metrics import point_mesh_distance, surface_agreement
 from spinemotion.fusion.spine_model import load_model, model_from_meshes_C, save_model
-
-from spinemotion.errors import ConfigError
 from spinemotion.geometry import axis_angle, inv, is_rigid, make_T
 
 
