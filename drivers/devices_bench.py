@@ -96,6 +96,7 @@ class _Streams:
         self.measuring = False
         self.arrivals: dict[str, list[int]] = {k: [] for k in ("us", "us_igtl", "tracker", "ft")}
         self.latency_ms: dict[str, list[float]] = {"us": [], "us_igtl": []}
+        self.dropped = {"us": 0, "us_igtl": 0}
         self.first: set[str] = set()
         self.health: dict[str, dict[str, int]] = {}
 
@@ -107,6 +108,7 @@ class _Streams:
                 return
             image = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width)
             self.arrivals[stream].append(now)
+            self.dropped[stream] += msg.dropped
             self.latency_ms[stream].append((now - self._decode(image)) / 1e6)
 
         return on_frame
@@ -200,11 +202,12 @@ def _result(streams: _Streams, measured_s: float, started: list[str], source: st
         "grabber_fps": round(_rate(streams.arrivals["us"], measured_s), 2),
         "grabber_latency_p50_ms": _percentile(us, 50),
         "grabber_latency_p99_ms": _percentile(us, 99),
-        "grabber_dropped": health.get("us", {}).get("us_dropped"),
+        "grabber_dropped": streams.dropped["us"],  # in the window; estimated from arrival gaps
         "grabber_path": "MJPEG over HTTP -> cv2.VideoCapture (FFmpeg) -> us node -> Zenoh",
         "igtl_fps": round(_rate(streams.arrivals["us_igtl"], measured_s), 2),
         "igtl_latency_p50_ms": _percentile(igtl, 50),
         "igtl_latency_p99_ms": _percentile(igtl, 99),
+        "igtl_dropped": streams.dropped["us_igtl"],  # in the window; from the frame numbers
         "emulator_rate_hz": config.us.expected_rate_hz,
         "tracker_hz": round(_rate(streams.arrivals["tracker"], measured_s), 2),
         "tracker_poll_hz": config.tracker.rate_hz,
