@@ -7,6 +7,7 @@ import itertools
 import numpy as np
 import pinocchio as pin
 import pytest
+
 from spinemotion.control.kinematics import (
     FLANGE,
     PROBE,
@@ -17,7 +18,6 @@ from spinemotion.control.kinematics import (
     solve_ik,
     wrench_from_joint_torques,
 )
-
 from spinemotion.errors import ConfigError
 
 HOME = np.radians([0.0, 30.0, 0.0, -60.0, 0.0, 90.0, 0.0])

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+
 from spinemotion.control.kinematics import PROBE, LbrModel
 from spinemotion.drivers.kuka.base import HoldController, JointCommand
 from spinemotion.drivers.kuka.client import FriClient
@@ -19,9 +20,8 @@ from spinemotion.drivers.kuka.controllers import JointTrajectoryController, Stat
 from spinemotion.drivers.kuka.protocol import MonitoringSample, SafetyState, SessionState
 from spinemotion.drivers.kuka.realtime import apply_realtime, fifo_permitted
 from spinemotion.drivers.kuka.sunrise import SunriseChannel
-from spinemotion.mock_hw.kuka.process import EmulatorOptions, EmulatorProcess
-
 from spinemotion.errors import CommandRejected, DeviceTimeoutError, SafetyTrip
+from spinemotion.mock_hw.kuka.process import EmulatorOptions, EmulatorProcess
 
 MAX_STEP = 0.002  # rad per cycle, the rig config's default
 # The machine running the suite is shared: both loops ask for SCHED_FIFO, as on a rig (ignored where

@@ -8,6 +8,7 @@ import struct
 
 import numpy as np
 import pytest
+
 from spinemotion.drivers.kuka import fri_pb2
 from spinemotion.drivers.kuka.generate import generate
 from spinemotion.drivers.kuka.protocol import (
@@ -22,7 +23,6 @@ from spinemotion.drivers.kuka.protocol import (
     sequence_gap,
 )
 from spinemotion.drivers.kuka.sunrise import format_error, format_line, parse_line, parse_vector
-
 from spinemotion.errors import ProtocolError
 
 VARINT, FIXED64, LEN = 0, 1, 2

@@ -8,17 +8,17 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from spinemotion.drivers.kuka.sunrise import SunriseChannel
-from spinemotion.mock_hw.kuka.contact import AppliedForce
-from spinemotion.mock_hw.kuka.controller import HOME_Q, FriControllerEmulator
-from spinemotion.mock_hw.kuka.sunrise_server import SunriseServer
 
+from spinemotion.drivers.kuka.sunrise import SunriseChannel
 from spinemotion.errors import (
     CommandRejected,
     DeviceOperationError,
     DeviceTimeoutError,
     DeviceUnavailableError,
 )
+from spinemotion.mock_hw.kuka.contact import AppliedForce
+from spinemotion.mock_hw.kuka.controller import HOME_Q, FriControllerEmulator
+from spinemotion.mock_hw.kuka.sunrise_server import SunriseServer
 
 
 @pytest.fixture

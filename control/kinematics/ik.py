@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+
 from spinemotion.control.kinematics.model import PROBE, LbrModel
 
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+
 from spinemotion.drivers.kuka.protocol import N_JOINTS, ClientCommandMode, MonitoringSample
 
 

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from spinemotion.drivers.kuka.base import Controller, Estimator, JointCommand, Observer
 from spinemotion.drivers.kuka.protocol import (
     DEFAULT_PORT,
@@ -34,7 +35,6 @@ from spinemotion.drivers.kuka.protocol import (
     sequence_gap,
 )
 from spinemotion.drivers.kuka.realtime import gc_paused
-
 from spinemotion.errors import DeviceTimeoutError, DeviceUnavailableError, ProtocolError, SafetyTrip
 
 log = logging.getLogger(__name__)
@@ -122,6 +122,7 @@ class FriClient:
         self._last_rx_ns = 0
         self._silent_counted = False
         self._period_s = 0.0
+        self._changed = False
 
     # -- life cycle ----------------------------------------------------------------------------
 
@@ -222,7 +223,7 @@ class FriClient:
         if not replied:
             return False
         for observer, every in self._observers:
-            if self.stats.replies % every == 0:
+            if self.stats.replies % every == 0 or self._changed:
                 observer(state, self.command)
         return True
 
@@ -254,15 +255,18 @@ class FriClient:
             stats.lost_packets += gap - 1
             if sample.quality != self.state.quality:
                 stats.quality_changes += 1
-            if sample.session_state != self.state.session_state:
+            self._changed = sample.session_state != self.state.session_state
+            if self._changed:
                 stats.session_changes += 1
                 log.info("FRI session %s -> %s (quality %s)", SessionState(self.state.session_state).name,
                          SessionState(sample.session_state).name, Quality(sample.quality).name)
             self._period_s = sample.send_period_s * min(gap, 10)
         else:
             self._period_s = sample.send_period_s
+            self._changed = True
         self.state, self._scratch = sample, self.state
-        self._have_state = True
+        # IDLE is a session's last message: the next session starts its counters afresh
+        self._have_state = sample.session_state != SessionState.IDLE
         self._last_rx_ns = time.monotonic_ns()
         self._silent_counted = False
         stats.cycles += 1

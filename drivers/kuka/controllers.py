@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from ruckig import ControlInterface, InputParameter, Result, Ruckig, Trajectory
+
 from spinemotion.drivers.kuka.base import JointCommand
 from spinemotion.drivers.kuka.protocol import MonitoringSample
 

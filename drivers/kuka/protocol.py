@@ -15,8 +15,8 @@ from enum import IntEnum
 
 import numpy as np
 from google.protobuf.message import DecodeError, EncodeError
-from spinemotion.drivers.kuka import fri_pb2
 
+from spinemotion.drivers.kuka import fri_pb2
 from spinemotion.errors import ProtocolError
 
 MONITORING_MESSAGE_ID = 0x245142

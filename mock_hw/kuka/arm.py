@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from spinemotion.control.kinematics import PROBE, LbrModel
 from spinemotion.drivers.kuka.protocol import ControlMode
 from spinemotion.mock_hw.kuka.contact import Contact

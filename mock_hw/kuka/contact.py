@@ -42,26 +42,51 @@ class PlaneSurface:
 
 
 class PhantomSurface:
-    """The phantom's gelatin top surface, placed in R by T_R_P (uses `Phantom.surface_height`)."""
+    """The phantom's gelatin top (`Phantom.surface_height`, z_R over x_R, y_R; NaN off the block).
 
-    def __init__(self, phantom: object, T_R_P: np.ndarray, step_m: float = 1e-3) -> None:
-        self.phantom = phantom
-        self.T_R_P = np.asarray(T_R_P, dtype=float)
-        self.T_P_R = np.linalg.inv(self.T_R_P)
-        self.step_m = step_m
+    The height field is sampled once on a grid and interpolated bilinearly: the phantom's own query
+    takes about 0.1 ms, too slow for a 1 kHz contact model, and the gelatin top does not move when the
+    spine bends. Off the block (NaN) there is no contact.
+    """
 
-    def _height(self, x: float, y: float) -> float:
-        return float(self.phantom.surface_height(x, y))  # type: ignore[attr-defined]
+    def __init__(self, phantom: object, step_m: float = 1e-3, margin_m: float = 0.02) -> None:
+        corners_R = self._block_corners_R(phantom)
+        self.x0, self.y0 = corners_R[:, 0].min() - margin_m, corners_R[:, 1].min() - margin_m
+        nx = int(np.ceil((corners_R[:, 0].max() + margin_m - self.x0) / step_m)) + 1
+        ny = int(np.ceil((corners_R[:, 1].max() + margin_m - self.y0) / step_m)) + 1
+        self.step = step_m
+        xs, ys = self.x0 + step_m * np.arange(nx), self.y0 + step_m * np.arange(ny)
+        X, Y = np.meshgrid(xs, ys, indexing="ij")
+        self.heights = np.asarray(phantom.surface_height(X, Y), dtype=float)  # type: ignore[attr-defined]
+
+    @staticmethod
+    def _block_corners_R(phantom: object) -> np.ndarray:
+        lo, hi = phantom.block_min_P, phantom.block_max_P  # type: ignore[attr-defined]
+        corners_P = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                              for z in (lo[2], hi[2])])
+        T = phantom.T_R_P  # type: ignore[attr-defined]
+        return corners_P @ T[:3, :3].T + T[:3, 3]
+
+    def _height_and_slope(self, x: float, y: float) -> tuple[float, float, float]:
+        u, v = (x - self.x0) / self.step, (y - self.y0) / self.step
+        i, j = int(np.floor(u)), int(np.floor(v))
+        if not (0 <= i < self.heights.shape[0] - 1 and 0 <= j < self.heights.shape[1] - 1):
+            return float("nan"), 0.0, 0.0
+        a, b = u - i, v - j
+        h00, h10 = self.heights[i, j], self.heights[i + 1, j]
+        h01, h11 = self.heights[i, j + 1], self.heights[i + 1, j + 1]
+        h = (1 - a) * (1 - b) * h00 + a * (1 - b) * h10 + (1 - a) * b * h01 + a * b * h11
+        dhdx = ((1 - b) * (h10 - h00) + b * (h11 - h01)) / self.step
+        dhdy = ((1 - a) * (h01 - h00) + a * (h11 - h10)) / self.step
+        return float(h), float(dhdx), float(dhdy)
 
     def depth(self, p_R: np.ndarray) -> tuple[float, np.ndarray]:
-        p_P = self.T_P_R[:3, :3] @ p_R + self.T_P_R[:3, 3]
-        h = self._height(p_P[0], p_P[1])
-        s = self.step_m  # normal from central differences of the height field
-        dhdx = (self._height(p_P[0] + s, p_P[1]) - self._height(p_P[0] - s, p_P[1])) / (2 * s)
-        dhdy = (self._height(p_P[0], p_P[1] + s) - self._height(p_P[0], p_P[1] - s)) / (2 * s)
-        n_P = np.array([-dhdx, -dhdy, 1.0])
-        n_P /= np.linalg.norm(n_P)
-        return float((h - p_P[2]) * n_P[2]), self.T_R_P[:3, :3] @ n_P
+        h, dhdx, dhdy = self._height_and_slope(float(p_R[0]), float(p_R[1]))
+        if not np.isfinite(h):
+            return -1.0, np.array([0.0, 0.0, 1.0])
+        n = np.array([-dhdx, -dhdy, 1.0])
+        n /= np.linalg.norm(n)
+        return float((h - p_R[2]) * n[2]), n
 
 
 @dataclass

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Trajectory
+
 from spinemotion.control.kinematics import FLANGE, PROBE, LbrModel, wrench_from_joint_torques
 from spinemotion.drivers.kuka.protocol import (
     ClientCommandMode,
@@ -45,11 +46,10 @@ from spinemotion.drivers.kuka.protocol import (
     SessionState,
 )
 from spinemotion.drivers.kuka.realtime import gc_paused
+from spinemotion.errors import CommandRejected, ConfigError, DeviceTimeoutError, ProtocolError
 from spinemotion.mock_hw.kuka.arm import ImpedanceArm
 from spinemotion.mock_hw.kuka.faults import FaultyLink, FriFaults
 from spinemotion.mock_hw.kuka.world import ProbeTruth, WorldView
-
-from spinemotion.errors import CommandRejected, ConfigError, DeviceTimeoutError, ProtocolError
 
 log = logging.getLogger(__name__)
 
@@ -203,8 +203,12 @@ class FriControllerEmulator:
             self._set_state(SessionState.MONITORING_WAIT)
 
     def close_session(self) -> None:
+        """FRISession.close(): a last monitoring message says IDLE, then the controller stops sending."""
         with self.lock:
             self._end_overlay("")
+            if self.client_addr is not None:
+                self.session_state = SessionState.IDLE
+                self._send_monitoring(time.monotonic_ns())
             self._reset_session()
             self.changed.notify_all()
 

@@ -24,9 +24,8 @@ from spinemotion.drivers.kuka.sunrise import (
     parse_line,
     parse_vector,
 )
-from spinemotion.mock_hw.kuka.controller import FriControllerEmulator, is_loopback
-
 from spinemotion.errors import CommandRejected, ConfigError, DeviceTimeoutError, ProtocolError
+from spinemotion.mock_hw.kuka.controller import FriControllerEmulator, is_loopback
 
 log = logging.getLogger(__name__)
 
