@@ -66,6 +66,13 @@ class RobotConfig(Section):
     state_decimation: int = Field(10, ge=1)   # publish every n-th state on robot/state
     realtime_priority: int = Field(0, ge=0, le=99)  # SCHED_FIFO priority when allowed; 0 = off
     cpu_affinity: list[int] = Field(default_factory=list)
+    client_host: str = "127.0.0.1"            # this PC's address towards the controller (FRI binds it)
+    control_mode: Literal["position", "joint_imp", "cart_imp"] = "position"
+    joint_stiffness: tuple[float, ...] = (1000.0,) * 7   # Nm/rad, joint_imp only
+    joint_damping: tuple[float, ...] = (0.7,) * 7        # damping ratio, joint_imp only
+    tool_xyz: tuple[float, float, float] = (0.0, 0.0, 0.20)  # probe face in the flange frame, m
+    tool_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)   # its orientation, rad (x-y-z fixed axes)
+    sunrise_timeout_s: float = Field(5.0, gt=0)
 
 
 class UsConfig(Section):

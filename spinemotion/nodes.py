@@ -27,6 +27,8 @@ NODES: dict[str, str] = {
     "mock_us": "spinemotion.mock_hw.us.node:run",
     "mock_tracker": "spinemotion.mock_hw.tracker.node:run",
     "mock_ft": "spinemotion.mock_hw.ft.node:run",
+    "robot": "spinemotion.drivers.kuka.node:run",
+    "mock_kuka": "spinemotion.mock_hw.kuka.node:run",
 }
 
 
