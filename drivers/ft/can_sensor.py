@@ -21,6 +21,7 @@ import can
 from spinemotion.drivers.ft import protocol
 from spinemotion.drivers.ft.base import ForceTorqueSensor, WrenchSample
 from spinemotion.errors import (
+    ConfigError,
     DeviceOperationError,
     DeviceTimeoutError,
     DeviceUnavailableError,
@@ -51,7 +52,8 @@ class CanFtSensor(ForceTorqueSensor):
     ) -> None:
         protocol.pdo_ids(node_id)  # validates the node id
         if counts_per_newton <= 0 or counts_per_newton_metre <= 0:
-            raise DeviceOperationError("F/T calibration: counts per unit must be positive")
+            raise ConfigError(f"ft calibration: counts per unit must be positive, got "
+                              f"{counts_per_newton} and {counts_per_newton_metre}")
         self.node_id = node_id
         self.counts_per_newton = counts_per_newton
         self.counts_per_newton_metre = counts_per_newton_metre

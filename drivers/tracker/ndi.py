@@ -19,6 +19,7 @@ import serial
 from spinemotion.drivers.tracker import protocol
 from spinemotion.drivers.tracker.base import ToolPose, Tracker, TrackerFrame
 from spinemotion.errors import (
+    ConfigError,
     DeviceInitError,
     DeviceOperationError,
     DeviceTimeoutError,
@@ -55,8 +56,9 @@ class NdiTracker(Tracker):
         max_failures: int = 3,
     ) -> None:
         if reply_format not in ("tx", "bx"):
-            raise DeviceInitError(f"tracker reply_format {reply_format!r}: expected 'tx' or 'bx'")
-        protocol.comm_params(baud)  # validates the baud rate before anything opens
+            raise ConfigError(f"tracker reply_format {reply_format!r}: expected 'tx' or 'bx'")
+        if baud not in protocol.BAUD_CODES:
+            raise ConfigError(f"tracker.baud {baud}: NDI trackers take {sorted(protocol.BAUD_CODES)}")
         self.url = url
         self.tools = list(tools)
         self.baud = baud

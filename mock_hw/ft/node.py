@@ -44,11 +44,12 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     args = {**DEFAULT_FAULTS, **node_args(config, name)}
     fields = {f.name for f in dataclasses.fields(FtFaults)}
     faults = FtFaults(**{k: v for k, v in args.items() if k in fields})
-    with NodeRuntime(config, name) as runtime:
+    counters: list = []  # filled once the model exists (it needs the runtime's bus)
+    with NodeRuntime(config, name, lambda: counters[0]() if counters else {}) as runtime:
         model = FtSensorModel(wrench_source(BusWorld(runtime.bus), RigTruth()), config.ft.node_id,
                               config.ft.counts_per_newton, config.ft.counts_per_newton_metre, faults,
                               seed=config.phantom.seed)
-        runtime._extra_counters = model.counters.as_dict
+        counters.append(model.counters.as_dict)
         with SocketcandServer(model, config.ft.port, config.ft.channel) as server:
             log.info("%s: F/T sensor emulator, socketcand on 127.0.0.1:%d", name, server.port)
             runtime.status = "ok"

@@ -63,12 +63,13 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
         placed.set()
 
     threading.Thread(target=place_phantom, name="phantom-placement", daemon=True).start()
-    with NodeRuntime(config, name) as runtime:
+    counters: list = []  # filled once the emulator exists (it needs the runtime's bus)
+    with NodeRuntime(config, name, lambda: counters[0]() if counters else {}) as runtime:
         world = BusWorld(runtime.bus)
         rate = float(args.get("camera_rate_hz", 60.0))
         markers = markers_for(config, world, truth, placed)
         emulator = NdiEmulator(markers, faults, rate, seed=config.phantom.seed)
-        runtime._extra_counters = emulator.counters.as_dict
+        counters.append(emulator.counters.as_dict)
         with serve(emulator, config.tracker.url) as server:
             log.info("%s: NDI emulator on %s", name, server.url)
             runtime.status = "ok"

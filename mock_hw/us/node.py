@@ -59,15 +59,16 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     roi = tuple(config.us.roi) if config.us.roi else None
     screen = Screen(tuple(args.get("screen_size", (640, 480))), roi) if roi else Screen()
     http_port, igtl_port = ports(config, args)
-    with NodeRuntime(config, name) as runtime:
+    counters: list = []  # filled once the emulator exists (it needs the runtime's bus)
+    with NodeRuntime(config, name, lambda: counters[0]() if counters else {}) as runtime:
         rate = float(args.get("rate_hz", config.us.expected_rate_hz))
         emulator = UsEmulator(BusWorld(runtime.bus), source, rate, screen, faults,
                               stamp_strip=bool(args.get("stamp_strip", False))).start()
         servers = [IgtlServer(emulator, igtl_port).start()]
         if http_port is not None:
             servers.append(MjpegServer(emulator, http_port).start())
-        runtime._extra_counters = lambda: {"rendered": emulator.rendered, "sent": emulator.sent,
-                                           "dropped": emulator.dropped}
+        counters.append(lambda: {"rendered": emulator.rendered, "sent": emulator.sent,
+                                 "dropped": emulator.dropped})
         log.info("%s: US emulator at %.0f Hz: %s", name, emulator.rate_hz, ", ".join(s.url for s in servers))
         runtime.status = "ok"
         stop.wait()
