@@ -8,6 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+
+from spinemotion.errors import ConfigError
+from spinemotion.geometry import inv, to_rotvec, transform_points
 from spinemotion.mock_hw.phantom import (
     AIR,
     GELATIN,
@@ -18,9 +21,6 @@ from spinemotion.mock_hw.phantom import (
     load_anatomy,
     procedural_anatomy,
 )
-
-from spinemotion.errors import ConfigError
-from spinemotion.geometry import inv, to_rotvec, transform_points
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "anatomy" / "lumbar-L1-L5"
 DIRECTIONS = ("left_lateral", "right_lateral", "flexion")
@@ -157,8 +157,10 @@ def test_bend_directions_and_sizes(nominal):
     shift = {d: nominal.pose_at(d, 1.0)[top][:3, 3] - T0[:3, 3] for d in DIRECTIONS}
     assert shift["left_lateral"][1] > 0.01 and shift["right_lateral"][1] < -0.01  # +y_P is the left
     assert shift["flexion"][0] > 0.01  # towards anterior
-    for direction, axis, maximum in (("left_lateral", [-1, 0, 0], nominal.params.max_lateral_rad),
-                                     ("flexion", [0, 1, 0], nominal.params.max_flexion_rad)):
+    for direction, axis, maximum in (
+        ("left_lateral", [-1, 0, 0], nominal.params.max_lateral_rad),
+        ("flexion", [0, 1, 0], nominal.params.max_flexion_rad),
+    ):
         rotvec = to_rotvec(nominal.pose_at(direction, 1.0)[top])
         assert float(rotvec @ np.array(axis)) == pytest.approx(maximum, rel=0.02)
     left, mirrored = nominal.pose_at("right_lateral", 0.7), nominal.pose_at("left_lateral", -0.7)
@@ -175,8 +177,11 @@ def test_joints_are_spherical_at_the_disc_centres(nominal):
     motions = nominal.motions(poses)
     for j, pivot in enumerate(nominal.disc_centres_P):
         upper, lower = nominal.levels[j], nominal.levels[j + 1]
-        assert np.allclose(motions[upper][:3, :3] @ pivot + motions[upper][:3, 3],
-                           motions[lower][:3, :3] @ pivot + motions[lower][:3, 3], atol=1e-9)
+        assert np.allclose(
+            motions[upper][:3, :3] @ pivot + motions[upper][:3, 3],
+            motions[lower][:3, :3] @ pivot + motions[lower][:3, 3],
+            atol=1e-9,
+        )
     top = nominal.levels[0]
     centroid = nominal.anatomy.T_P_L0[top][:3, 3]
     assert np.linalg.norm(motions[top][:3, :3] @ centroid + motions[top][:3, 3] - centroid) > 0.01
@@ -203,11 +208,22 @@ def test_continuous_profile(phantom):
 
 def test_media_and_gelatin_surface(phantom):
     x_s = phantom.surface_x_P
-    points = np.array([[x_s - phantom.params.water_depth_m - 0.01, 0, 0.1], [x_s - 0.005, 0, 0.1],
-                       [x_s + 0.005, 0, 0.1], [x_s + 0.005, 1.0, 0.1]])
+    points = np.array(
+        [
+            [x_s - phantom.params.water_depth_m - 0.01, 0, 0.1],
+            [x_s - 0.005, 0, 0.1],
+            [x_s + 0.005, 0, 0.1],
+            [x_s + 0.005, 1.0, 0.1],
+        ]
+    )
     assert list(phantom.medium(points)) == [AIR, WATER, GELATIN, WATER]
-    centre_P = np.array([x_s, 0.5 * (phantom.block_min_P[1] + phantom.block_max_P[1]),
-                         0.5 * (phantom.block_min_P[2] + phantom.block_max_P[2])])
+    centre_P = np.array(
+        [
+            x_s,
+            0.5 * (phantom.block_min_P[1] + phantom.block_max_P[1]),
+            0.5 * (phantom.block_min_P[2] + phantom.block_max_P[2]),
+        ]
+    )
     centre_R = transform_points(phantom.T_R_P, centre_P[None])[0]
     assert centre_R[2] == pytest.approx(phantom.params.surface_height_R_m)
     assert float(phantom.surface_height(centre_R[0], centre_R[1])) == pytest.approx(centre_R[2])

@@ -22,6 +22,7 @@ from spinemotion.geometry import make_T
 
 if TYPE_CHECKING:
     import trimesh
+
     from spinemotion.mock_hw.phantom.fields import VertebraField
 
 MESH_SUFFIXES = (".ply", ".stl", ".obj")

@@ -14,11 +14,11 @@ from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from spinemotion.mock_hw.phantom import bending
-from spinemotion.mock_hw.phantom.anatomy import Anatomy
 
 from spinemotion.errors import ConfigError
 from spinemotion.geometry import inv, make_T, transform_points
+from spinemotion.mock_hw.phantom import bending
+from spinemotion.mock_hw.phantom.anatomy import Anatomy
 
 AIR, WATER, GELATIN = 0, 1, 2
 

@@ -9,9 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from spinemotion.mock_hw.phantom.phantom import Phantom
 
 from spinemotion.geometry import make_T
+from spinemotion.mock_hw.phantom.phantom import Phantom
 
 _COLOURS = np.array(
     [
@@ -143,6 +143,7 @@ def bmode_sweep(simulator, poses: dict[str, np.ndarray], out_png: str | Path, fr
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from spinemotion.mock_hw.bmode import probe_pose
 
     ph = simulator.phantom

@@ -13,9 +13,9 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from spinemotion.mock_hw.phantom.anatomy import Anatomy, anatomy_from_meshes_P, normalise_level
 
 from spinemotion.geometry import axis_angle, make_T
+from spinemotion.mock_hw.phantom.anatomy import Anatomy, anatomy_from_meshes_P, normalise_level
 
 MM = 1e-3
 
