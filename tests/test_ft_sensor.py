@@ -125,7 +125,7 @@ def test_bus_off_raises_then_reopens(server, sensor):
     read_n(sensor, 5)
     server.model.bus_off_for(0.2)
     with pytest.raises(CanBusOff):
-        read_n(sensor, 50)
+        read_n(sensor, 2000)  # the buffered samples, then the error frame
     samples, deadline = [], time.monotonic() + 3.0
     while len(samples) < 20 and time.monotonic() < deadline:
         with contextlib.suppress(DeviceTimeoutError):
@@ -136,13 +136,15 @@ def test_bus_off_raises_then_reopens(server, sensor):
 def test_disconnect_times_out_then_reconnects(server, sensor):
     read_n(sensor, 5)
     server.disconnect_all()
-    errors = 0
-    for _ in range(3):
-        with pytest.raises(DeviceTimeoutError):
+    timeouts, deadline = 0, time.monotonic() + 3.0
+    while timeouts < 3 and time.monotonic() < deadline:  # samples already buffered come first
+        try:
             sensor.read(0.05)
-        errors += 1
-    assert sensor.read(0.5).valid
-    assert sensor.counters.reconnects == 1 and sensor.counters.timeouts == errors
+        except DeviceTimeoutError:
+            timeouts += 1
+    assert timeouts == 3
+    assert sensor.read(0.5).valid  # reopens the bus first
+    assert sensor.counters.reconnects == 1 and sensor.counters.timeouts == 3
 
 
 def test_noise_and_drift_by_parameter(server, sensor):

@@ -106,13 +106,13 @@ def test_stall_times_out_and_disconnect_reconnects(machine, kind):
         emulator.stall(0.6)
         time.sleep(0.15)  # let already queued frames drain
         with pytest.raises(DeviceTimeoutError):
-            while True:
+            for _ in range(20):  # frames queued before the stall come first
                 grabber.read(0.2)
         time.sleep(0.5)
         read_frames(grabber, 2)
         emulator.disconnect()
         with pytest.raises(DeviceUnavailableError):
-            while True:
+            for _ in range(20):
                 grabber.read(1.0)
         frame = grabber.read(2.0)  # reconnects first
         assert frame.image.shape == (240, 320)
