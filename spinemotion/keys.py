@@ -22,6 +22,7 @@ STREAMS: dict[str, str] = {
     "tracker/tools": "spinemotion.msgs.TrackerTools",
     "us/frame": "spinemotion.msgs.UsFrame",
     "us/bone_mask": "spinemotion.msgs.BoneMask",
+    "perception/l1_motion": "spinemotion.msgs.RegionMotion",
     "fusion/bend": "spinemotion.msgs.BendState",
     "fusion/vertebrae": "spinemotion.msgs.VertebraPoses",
     "scan/state": "spinemotion.msgs.ScanState",

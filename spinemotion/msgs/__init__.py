@@ -14,6 +14,7 @@ from spinemotion.msgs.common_pb2 import Pose, Quaternion, Vector3
 from spinemotion.msgs.devices_pb2 import BoneMask, ToolPose, ToolStatus, TrackerTools, UsFrame, Wrench
 from spinemotion.msgs.fusion_pb2 import BendState, ScanState, VertebraPose, VertebraPoses
 from spinemotion.msgs.node_pb2 import NodeHealth
+from spinemotion.msgs.perception_pb2 import RegionMotion
 from spinemotion.msgs.robot_pb2 import (
     CommandReply,
     FriQuality,
@@ -38,6 +39,7 @@ __all__ = [
     "NodeHealth",
     "Pose",
     "Quaternion",
+    "RegionMotion",
     "RobotState",
     "ScanState",
     "SimBendRequest",
@@ -70,7 +72,7 @@ def _foxglove_types() -> dict[str, type[Message]]:
 _OWN = (
     RobotState, MoveToRequest, SweepRequest, SimpleRequest, CommandReply, JointTarget,
     Wrench, TrackerTools, UsFrame, BoneMask, BendState, VertebraPoses, ScanState, NodeHealth,
-    SimProbeState, SimPhantomState, SimBendRequest,
+    SimProbeState, SimPhantomState, SimBendRequest, RegionMotion,
 )
 MESSAGE_TYPES: dict[str, type[Message]] = {cls.DESCRIPTOR.full_name: cls for cls in _OWN}
 MESSAGE_TYPES.update(_foxglove_types())

@@ -1,0 +1,178 @@
+"""`spinemotion node perception`: bone masks for every frame, compounded sweeps, live L1 motion.
+
+Subscribes `us/frame`, `robot/state` (flange poses for T_C_U) and `fusion/vertebrae` (the CBCT
+model's levels, for vertebra labels); publishes `us/bone_mask` and, while tracking,
+`perception/l1_motion`. Commands (SimpleRequest → CommandReply): `sweep_start`, `sweep_stop`
+(compounds the frames since `sweep_start` into `<output_dir>/<reason or 'sweep'>.ply` and `.nrrd`;
+the reply's reason is the PLY path), `track_start`, `track_stop`.
+
+Frames are processed in one worker thread from a queue of length 2: when segmentation falls behind
+the probe, the oldest frames are dropped (and counted) rather than the latency growing without bound.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+
+import numpy as np
+
+from spinemotion.config import RigConfig
+from spinemotion.errors import CommandRejected, SpinemotionError
+from spinemotion.geometry import from_quat
+from spinemotion.msgs import (
+    BoneMask,
+    CommandReply,
+    RegionMotion,
+    RobotState,
+    SimpleRequest,
+    UsFrame,
+    Vector3,
+    VertebraPoses,
+)
+from spinemotion.node import NodeRuntime
+from spinemotion.perception.pipeline import FrameResult, PerceptionPipeline, chain_from_config
+
+log = logging.getLogger(__name__)
+
+
+def pose_matrix(pose) -> np.ndarray:
+    q = pose.orientation
+    quat = [q.x, q.y, q.z, q.w] if (q.x, q.y, q.z, q.w) != (0, 0, 0, 0) else [0, 0, 0, 1]
+    return from_quat(quat, [pose.position.x, pose.position.y, pose.position.z])
+
+
+def decode_frame(msg: UsFrame) -> np.ndarray:
+    """The frame's pixels; ProtocolError-like ValueError naming the mismatch."""
+    expected = int(msg.width) * int(msg.height)
+    if expected == 0 or len(msg.data) != expected:
+        raise ValueError(f"us/frame {msg.frame_counter}: {len(msg.data)} bytes for {msg.width}x{msg.height}")
+    return np.frombuffer(msg.data, dtype=np.uint8).reshape(msg.height, msg.width)
+
+
+def mask_message(msg: UsFrame, result: FrameResult) -> BoneMask:
+    return BoneMask(
+        stamp_ns=msg.stamp_ns,
+        frame_counter=msg.frame_counter,
+        width=msg.width,
+        height=msg.height,
+        spacing_x=msg.spacing_x,
+        spacing_y=msg.spacing_y,
+        labels=result.labels.tobytes(),
+        method=result.method,
+        latency_s=result.latency_s,
+    )
+
+
+def motion_message(msg: UsFrame, result: FrameResult, level: str, method: str) -> RegionMotion:
+    step = result.motion
+    return RegionMotion(
+        stamp_ns=msg.stamp_ns,
+        frame_counter=msg.frame_counter,
+        level=level,
+        step=Vector3(x=float(step.step_m[0]), y=float(step.step_m[1])),
+        total=Vector3(x=float(step.total_m[0]), y=float(step.total_m[1])),
+        pixels=step.pixels,
+        valid=step.valid,
+        method=method,
+        latency_s=result.latency_s,
+    )
+
+
+def run(config: RigConfig, name: str, stop: threading.Event) -> None:
+    pipeline = PerceptionPipeline(config.perception, chain_from_config(config.calibration))
+    frames: queue.Queue[UsFrame] = queue.Queue(maxsize=2)
+    counters = {"dropped_frames": 0, "decode_errors": 0}
+    lock = threading.Lock()  # the pipeline is used by the worker and by command handlers
+    with NodeRuntime(config, name, counters=lambda: {**pipeline.counters, **counters}) as node:
+        bus = node.bus
+        masks = bus.publisher("bone_mask", BoneMask, node="us")
+        motions = bus.publisher("l1_motion", RegionMotion)
+
+        def on_frame(msg: UsFrame) -> None:
+            while True:
+                try:
+                    frames.put_nowait(msg)
+                    return
+                except queue.Full:
+                    try:
+                        frames.get_nowait()
+                        counters["dropped_frames"] += 1
+                    except queue.Empty:
+                        pass
+
+        def on_state(msg: RobotState) -> None:
+            if msg.HasField("T_R_F"):
+                with lock:
+                    pipeline.add_flange_pose(int(msg.stamp_ns), pose_matrix(msg.T_R_F))
+
+        def on_vertebrae(msg: VertebraPoses) -> None:
+            T_C_L = {v.level: pose_matrix(v.T_C_L) for v in msg.vertebrae}
+            if tuple(T_C_L) != pipeline.levels:
+                with lock:
+                    pipeline.set_model(T_C_L)
+
+        bus.subscriber("us/frame", UsFrame, on_frame)
+        bus.subscriber("robot/state", RobotState, on_state)
+        bus.subscriber("fusion/vertebrae", VertebraPoses, on_vertebrae)
+        _serve_commands(bus, pipeline, lock)
+        node.status = "ok"
+        while not stop.is_set():
+            try:
+                msg = frames.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                image = decode_frame(msg)
+                with lock:
+                    result = pipeline.process(image, (msg.spacing_x, msg.spacing_y), int(msg.stamp_ns))
+            except (ValueError, SpinemotionError) as err:
+                counters["decode_errors"] += 1
+                bus.rate_log.warning("frame", "%s: dropped a frame: %s", name, err)
+                continue
+            masks.put(mask_message(msg, result))
+            if result.motion is not None:
+                motions.put(
+                    motion_message(msg, result, config.perception.track_level, config.perception.flow)
+                )
+
+
+def _serve_commands(bus, pipeline: PerceptionPipeline, lock: threading.Lock) -> None:
+    def reply(reason: str = "") -> CommandReply:
+        return CommandReply(stamp_ns=time.time_ns(), accepted=True, done=True, reason=reason)
+
+    def sweep_start(_req: SimpleRequest) -> CommandReply:
+        with lock:
+            pipeline.start_sweep()
+        return reply()
+
+    def sweep_stop(req: SimpleRequest) -> CommandReply:
+        with lock:
+            if pipeline.sweep is None:
+                raise CommandRejected("sweep_stop", "no sweep is being recorded")
+            try:
+                cloud, paths = pipeline.stop_sweep(req.reason or "sweep")
+            except SpinemotionError as err:
+                raise CommandRejected("sweep_stop", str(err)) from err
+        log.info("compounded %d points into %s", len(cloud), paths["cloud"])
+        return reply(str(paths["cloud"]))
+
+    def track_start(_req: SimpleRequest) -> CommandReply:
+        with lock:
+            pipeline.start_tracking()
+        return reply()
+
+    def track_stop(_req: SimpleRequest) -> CommandReply:
+        with lock:
+            total = pipeline.stop_tracking()
+        return reply("" if total is None else f"total displacement {total[0]:.6f} {total[1]:.6f} m")
+
+    for verb, handler in (
+        ("sweep_start", sweep_start),
+        ("sweep_stop", sweep_stop),
+        ("track_start", track_start),
+        ("track_stop", track_stop),
+    ):
+        bus.serve(verb, SimpleRequest, CommandReply, handler)

@@ -1,0 +1,203 @@
+"""The perception pipeline of one rig, free of the bus: frames and robot poses in; bone masks,
+compounded sweeps and the tracked vertebra's motion out. The node (`node.py`) feeds it from Zenoh;
+tests and benches call it directly.
+
+Per frame: segment (U-Net or classical), label vertebra-wise from the frame's pose and the CBCT
+model's levels (when fusion has published them), keep the frame for the sweep being recorded, and,
+while tracking, integrate the flow of the tracked vertebra's bone region.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from spinemotion.config import CalibrationConfig, PerceptionConfig
+from spinemotion.errors import ConfigError, ProtocolError
+from spinemotion.geometry import PoseBuffer, is_rigid
+from spinemotion.perception.compounding import (
+    CalibrationChain,
+    LabelledCloud,
+    compound,
+    compound_volume,
+    write_nrrd,
+    write_ply,
+)
+from spinemotion.perception.flow import DisplacementTracker, TrackStep, get_flow
+from spinemotion.perception.segmentation import VertebraLabeller, get_segmenter, unlabelled
+
+
+def load_transform(path: Path | None, what: str) -> np.ndarray:
+    """A 4x4 rigid transform (metres) from a calibration JSON `{"T": [[...]]}`; identity for None."""
+    if path is None:
+        return np.eye(4)
+    try:
+        T = np.array(json.loads(Path(path).read_text())["T"], dtype=float)
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ConfigError(
+            f"{path}: cannot read {what} (expected JSON with a 4x4 'T' in metres): {err}"
+        ) from err
+    if T.shape != (4, 4) or not is_rigid(T, tol=1e-4):
+        raise ConfigError(f"{path}: {what} is not a rigid 4x4 transform")
+    return T
+
+
+def chain_from_config(cal: CalibrationConfig) -> CalibrationChain:
+    return CalibrationChain(
+        T_C_O=load_transform(cal.T_C_O, "T_C_O"),
+        T_O_R=load_transform(cal.T_O_R, "T_O_R"),
+        T_F_U=load_transform(cal.T_F_U, "T_F_U"),
+        latency_s=cal.frame_latency_s,
+    )
+
+
+@dataclass
+class FrameResult:
+    labels: np.ndarray  # uint8 label image (0, k, 255)
+    method: str
+    latency_s: float
+    T_C_U: np.ndarray | None  # None when no robot pose covers the frame
+    motion: TrackStep | None = None
+
+
+@dataclass
+class Sweep:
+    images: list[np.ndarray] = field(default_factory=list)
+    labels: list[np.ndarray] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)
+    spacing_m: tuple[float, float] | None = None
+    dropped: int = 0
+
+
+class PerceptionPipeline:
+    def __init__(self, config: PerceptionConfig, chain: CalibrationChain) -> None:
+        self.config = config
+        self.chain = chain
+        self.segmenter = get_segmenter(config)
+        self.flange = PoseBuffer(max_samples=20000, max_extrapolation_ns=int(20e6))
+        self.labeller: VertebraLabeller | None = None
+        self.levels: tuple[str, ...] = ()
+        self.sweep: Sweep | None = None
+        self.tracker: DisplacementTracker | None = None
+        self._track_pending = False
+        self._flow = None
+        self.counters = {
+            "frames": 0,
+            "bad_frames": 0,
+            "no_pose": 0,
+            "sweep_frames": 0,
+            "track_steps": 0,
+            "track_invalid": 0,
+            "stale_poses": 0,
+        }
+
+    # --- inputs -------------------------------------------------------------------------------
+    def add_flange_pose(self, stamp_ns: int, T_R_F: np.ndarray) -> None:
+        try:
+            self.flange.add(stamp_ns, T_R_F)
+        except ValueError:  # an older sample than the last one (reordered on the bus): skip it
+            self.counters["stale_poses"] += 1
+
+    def set_model(self, T_C_L: dict[str, np.ndarray]) -> None:
+        """The CBCT model's vertebra poses (top to bottom), from fusion: enables vertebra labels."""
+        self.levels = tuple(T_C_L)
+        self.labeller = VertebraLabeller.from_poses(T_C_L) if T_C_L else None
+
+    def frame_pose(self, stamp_ns: int) -> np.ndarray | None:
+        try:
+            shift = round(self.chain.latency_s * 1e9)
+            return self.chain.T_C_U(self.flange.lookup(int(stamp_ns) - shift))
+        except LookupError:
+            return None
+
+    def process(self, image: np.ndarray, spacing_m: tuple[float, float], stamp_ns: int) -> FrameResult:
+        """Segments, labels and (when active) records and tracks one frame; ProtocolError for bad input."""
+        self.counters["frames"] += 1
+        start = time.perf_counter()
+        try:
+            seg = self.segmenter.segment(image, spacing_m)
+        except ProtocolError:
+            self.counters["bad_frames"] += 1
+            raise
+        T_C_U = self.frame_pose(stamp_ns)
+        if T_C_U is None:
+            self.counters["no_pose"] += 1
+        if self.labeller is not None and T_C_U is not None:
+            labels = self.labeller.label_mask(seg.mask, T_C_U, spacing_m)
+        else:
+            labels = unlabelled(seg.mask)
+        motion = self._track(image, labels, spacing_m, stamp_ns)
+        self._record(image, labels, T_C_U, spacing_m)
+        return FrameResult(labels, seg.method, time.perf_counter() - start, T_C_U, motion)
+
+    # --- sweeps -------------------------------------------------------------------------------
+    def start_sweep(self) -> None:
+        self.sweep = Sweep()
+
+    def _record(self, image, labels, T_C_U, spacing_m) -> None:
+        sweep = self.sweep
+        if sweep is None or T_C_U is None:
+            return
+        if len(sweep.images) >= self.config.sweep_max_frames:
+            sweep.dropped += 1
+            return
+        sweep.images.append(image)
+        sweep.labels.append(labels)
+        sweep.poses.append(T_C_U)
+        sweep.spacing_m = spacing_m
+        self.counters["sweep_frames"] += 1
+
+    def stop_sweep(
+        self, name: str = "sweep", out_dir: Path | None = None
+    ) -> tuple[LabelledCloud, dict[str, Path]]:
+        """Compounds the recorded sweep; writes `<name>.ply` (labelled cloud) and `<name>.nrrd`."""
+        sweep, self.sweep = self.sweep, None
+        if sweep is None or not sweep.images:
+            raise ConfigError("no sweep frames with a robot pose were recorded (was a sweep started?)")
+        c = self.config
+        poses = np.array(sweep.poses)
+        cloud = compound(
+            None, np.array(sweep.labels), poses, sweep.spacing_m, c.outlier_neighbours, c.outlier_std
+        )
+        out_dir = Path(out_dir or c.output_dir)
+        paths = {"cloud": write_ply(cloud, out_dir / f"{name}.ply")}
+        masks = (np.array(sweep.labels) > 0).astype(np.uint8) * 255
+        volume = compound_volume(masks, poses, sweep.spacing_m, c.voxel_size, c.compounding, c.fill_holes)
+        paths["volume"] = write_nrrd(volume, out_dir / f"{name}.nrrd")
+        return cloud, paths
+
+    # --- tracking -----------------------------------------------------------------------------
+    def start_tracking(self) -> None:
+        """Tracking starts at the next frame (which brings the spacing); the total restarts at zero."""
+        self.tracker = None
+        self._track_pending = True
+
+    def stop_tracking(self) -> np.ndarray | None:
+        tracker, self.tracker, self._track_pending = self.tracker, None, False
+        return None if tracker is None else tracker.total_m
+
+    def tracked_index(self) -> int | None:
+        """1-based index of the tracked level, when the model's levels are known."""
+        level = self.config.track_level
+        return self.levels.index(level) + 1 if level in self.levels else None
+
+    def _track(self, image, labels, spacing_m, stamp_ns) -> TrackStep | None:
+        if self._track_pending:
+            if self._flow is None:
+                self._flow = get_flow(self.config)
+            self.tracker = DisplacementTracker(self._flow, spacing_m)
+            self._track_pending = False
+        if self.tracker is None:
+            return None
+        k = self.tracked_index()
+        # with labels, the tracked vertebra's bone only; without, all bone (the probe sits on it)
+        region = labels == k if k is not None else labels > 0
+        step = self.tracker.update(image, region, stamp_ns)
+        if step is not None:
+            self.counters["track_steps"] += 1
+            self.counters["track_invalid"] += int(not step.valid)
+        return step

@@ -1,0 +1,65 @@
+"""Shared helpers of the training scripts: threads, time budget, checkpoints, ONNX export."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def setup(seed: int, threads: int) -> None:
+    """Seeded and bounded: the training machine's cores are shared."""
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    torch.set_num_threads(threads)
+    torch.set_num_interop_threads(1)
+
+
+class Budget:
+    """Stops a training loop after `minutes` of wall time or `max_steps`, whichever comes first."""
+
+    def __init__(self, minutes: float, max_steps: int) -> None:
+        self.deadline = time.monotonic() + 60.0 * minutes
+        self.max_steps = max_steps
+        self.start = time.monotonic()
+
+    def done(self, step: int) -> bool:
+        return step >= self.max_steps or time.monotonic() >= self.deadline
+
+    @property
+    def elapsed_s(self) -> float:
+        return time.monotonic() - self.start
+
+
+def export_onnx(
+    model: torch.nn.Module,
+    inputs: tuple[torch.Tensor, ...],
+    path: Path,
+    input_names: list[str],
+    output_name: str,
+) -> Path:
+    """ONNX (opset 17) with dynamic height and width, through the TorchScript exporter, which gives
+    plain static graphs that ONNX Runtime optimises well."""
+    model.eval()
+    axes = {name: {2: "height", 3: "width"} for name in [*input_names, output_name]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(
+        model,
+        inputs,
+        str(path),
+        dynamo=False,
+        opset_version=17,
+        input_names=input_names,
+        output_names=[output_name],
+        dynamic_axes=axes,
+        do_constant_folding=True,
+    )
+    return path
+
+
+def write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2))

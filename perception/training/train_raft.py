@@ -1,0 +1,187 @@
+"""Trains RAFT-small on simulated frame pairs with their true motion and exports it (a script).
+
+    .venv/bin/python -m spinemotion.perception.training.train_raft --minutes 20
+
+Data: runs/perception-data/flow-{train,val}.npz (bend steps and probe slides, the true flow from
+the phantom's tissue model). Augmentation on top: lateral mirror, a random extra translation of the
+second frame (added to the flow exactly), gain changes between the frames and extra decorrelating
+noise. Loss: RAFT's sequence loss (gamma 0.8) on the end-point error, weighted 5x near bone, where the
+tracker reads the flow. The checkpoint with the best validation EPE near bone is exported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from spinemotion.perception.training.common import Budget, export_onnx, setup, write_json
+from spinemotion.perception.training.nets import RAFTExport, RAFTSmall
+
+MODEL_DIR = Path(__file__).resolve().parents[1] / "models" / "raft"
+
+
+def bone_weight(labels: np.ndarray) -> np.ndarray:
+    """1 everywhere, 5 within ~2 mm of the bone surface label."""
+    near = np.array([cv2.dilate((lab > 0).astype(np.uint8), np.ones((9, 15), np.uint8)) for lab in labels])
+    return 1.0 + 4.0 * near.astype(np.float32)
+
+
+CROP = 160  # training crops (RAFT trains on crops too); a multiple of 16
+
+
+def crop_near_bone(a, b, flow, weight, rng: np.random.Generator):
+    """A CROP x CROP window per sample, centred near the bone most of the time."""
+    out = [[], [], [], []]
+    h, w = a.shape[1:]
+    for i in range(len(a)):
+        rows, cols = np.nonzero(weight[i] > 1)
+        if len(rows) and rng.random() < 0.8:
+            j = int(rng.integers(len(rows)))
+            r0, c0 = (
+                rows[j] - CROP // 2 + int(rng.integers(-40, 41)),
+                cols[j] - CROP // 2 + int(rng.integers(-40, 41)),
+            )
+        else:
+            r0, c0 = int(rng.integers(0, h - CROP + 1)), int(rng.integers(0, w - CROP + 1))
+        r0, c0 = int(np.clip(r0, 0, h - CROP)), int(np.clip(c0, 0, w - CROP))
+        for k, arr in enumerate((a, b, flow, weight)):
+            out[k].append(arr[i, r0 : r0 + CROP, c0 : c0 + CROP])
+    return [np.array(o) for o in out]
+
+
+def augment(a: np.ndarray, b: np.ndarray, flow: np.ndarray, rng: np.random.Generator):
+    a, b, flow = a.astype(np.float32), b.astype(np.float32), flow.astype(np.float32).copy()
+    for i in range(len(a)):
+        if rng.random() < 0.5:
+            a[i], b[i] = a[i][:, ::-1], b[i][:, ::-1]
+            flow[i] = flow[i][:, ::-1]
+            flow[i, ..., 0] *= -1
+        if rng.random() < 0.6:  # the probe slides a little more: shift frame 2, the flow follows
+            t = rng.uniform(-4, 4, 2) * np.array([1.0, 0.5])
+            b[i] = cv2.warpAffine(
+                b[i],
+                np.float32([[1, 0, t[0]], [0, 1, t[1]]]),
+                b[i].shape[::-1],
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REFLECT,
+            )
+            flow[i] += t.astype(np.float32)
+        b[i] = b[i] + rng.uniform(-12, 12)  # gain change
+        b[i] += rng.normal(0, 1, b[i].shape).astype(np.float32) * rng.uniform(0, 10)  # decorrelation
+    return np.clip(a, 0, 255), np.clip(b, 0, 255), flow
+
+
+def sequence_loss(preds: list[torch.Tensor], flow: torch.Tensor, weight: torch.Tensor, gamma: float = 0.8):
+    n = len(preds)
+    loss = 0.0
+    for i, pred in enumerate(preds):
+        epe = torch.linalg.vector_norm(pred - flow, dim=1)
+        loss = loss + gamma ** (n - i - 1) * (weight * epe).mean()
+    return loss
+
+
+@torch.no_grad()
+def validate(model: RAFTSmall, data, batch: int = 8) -> dict[str, float]:
+    model.eval()
+    all_epe, bone_epe = [], []
+    for i in range(0, len(data["image0"]), batch):
+        a = torch.from_numpy(data["image0"][i : i + batch].astype(np.float32)[:, None])
+        b = torch.from_numpy(data["image1"][i : i + batch].astype(np.float32)[:, None])
+        pred = model(a, b, last_only=True)[-1].numpy().transpose(0, 2, 3, 1)
+        epe = np.linalg.norm(pred - data["flow"][i : i + batch].astype(np.float32), axis=-1)
+        near = bone_weight(data["labels0"][i : i + batch]) > 1
+        all_epe.append(epe.mean(axis=(1, 2)))
+        bone_epe.append(
+            np.array([e[m].mean() if m.any() else np.nan for e, m in zip(epe, near, strict=True)])
+        )
+    model.train()
+    return {
+        "epe": float(np.mean(np.concatenate(all_epe))),
+        "epe_bone": float(np.nanmean(np.concatenate(bone_epe))),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--data", type=Path, default=Path("runs/perception-data"))
+    parser.add_argument("--out", type=Path, default=MODEL_DIR)
+    parser.add_argument("--minutes", type=float, default=20.0)
+    parser.add_argument("--max-steps", type=int, default=50000)
+    parser.add_argument("--batch", type=int, default=6)
+    parser.add_argument("--iters", type=int, default=4)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    setup(args.seed, args.threads)
+    train = dict(np.load(args.data / "flow-train.npz"))
+    val = dict(np.load(args.data / "flow-val.npz"))
+    weights = bone_weight(train["labels0"])
+    model = RAFTSmall(iters=args.iters)
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-5)
+    budget = Budget(args.minutes, args.max_steps)
+    rng = np.random.default_rng(args.seed)
+    best, best_state, step, history = np.inf, None, 0, []
+    while not budget.done(step):
+        idx = rng.integers(len(train["image0"]), size=args.batch)
+        a, b, flow, w = crop_near_bone(
+            train["image0"][idx], train["image1"][idx], train["flow"][idx], weights[idx], rng
+        )
+        a, b, flow = augment(a, b, flow, rng)
+        frac = min(budget.elapsed_s / (60.0 * args.minutes), 1.0)
+        for group in opt.param_groups:  # short warm-up, then cosine decay over the time budget
+            group["lr"] = args.lr * min(1.0, (step + 1) / 200) * 0.5 * (1 + np.cos(np.pi * frac))
+        preds = model(
+            torch.from_numpy(np.ascontiguousarray(a[:, None])),
+            torch.from_numpy(np.ascontiguousarray(b[:, None])),
+            iters=args.iters,
+        )
+        loss = sequence_loss(preds, torch.from_numpy(flow.transpose(0, 3, 1, 2).copy()), torch.from_numpy(w))
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        step += 1
+        if step % 200 == 0 or budget.done(step):
+            metrics = validate(model, val)
+            history.append(
+                {
+                    "step": step,
+                    "loss": round(float(loss.detach()), 4),
+                    **{k: round(v, 4) for k, v in metrics.items()},
+                    "elapsed_s": round(budget.elapsed_s, 1),
+                }
+            )
+            print(history[-1], flush=True)
+            if metrics["epe_bone"] < best:
+                best, best_state = metrics["epe_bone"], {k: v.clone() for k, v in model.state_dict().items()}
+    model.load_state_dict(best_state)
+    zeros = torch.zeros(1, 1, 256, 256)
+    path = export_onnx(
+        RAFTExport(model), (zeros, zeros), args.out / "raft_small_us.onnx", ["image1", "image2"], "flow"
+    )
+    write_json(
+        args.out / "training.json",
+        {
+            "recipe": vars(args) | {"data": str(args.data), "out": str(args.out)},
+            "parameters": sum(p.numel() for p in model.parameters()),
+            "steps": step,
+            "wall_s": round(budget.elapsed_s, 1),
+            "best_val_epe_bone": round(float(best), 4),
+            "history": history,
+            "torch": torch.__version__,
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "onnx": path.name,
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,121 @@
+"""The perception node over a real Zenoh bus on loopback: frames and robot states in, bone masks,
+compounded sweeps and the tracked vertebra's motion out; bad frames are counted, never fatal."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from spinemotion.bus import Bus
+from spinemotion.geometry import make_T, to_quat
+from spinemotion.msgs import (
+    BoneMask,
+    CommandReply,
+    NodeHealth,
+    Pose,
+    Quaternion,
+    RegionMotion,
+    RobotState,
+    SimpleRequest,
+    UsFrame,
+    Vector3,
+)
+from spinemotion.perception.compounding import read_ply
+from spinemotion.perception.node import run
+
+SPACING = (0.15e-3, 0.27e-3)
+
+
+def frame(i: int, tex: np.ndarray) -> np.ndarray:
+    """Synthetic B-mode: speckle moving 1 px right per frame, a bone echo with a shadow."""
+    moved = cv2.warpAffine(tex, np.float32([[1, 0, i], [0, 1, 0]]), tex.shape[::-1])
+    img = moved[16:16 + 128, 16:16 + 160].copy()
+    img[70:73, 30:130] = 235
+    img[73:, 30:130] *= 0.1
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def pose_msg(T: np.ndarray) -> Pose:
+    q, t = to_quat(T)
+    return Pose(position=Vector3(x=t[0], y=t[1], z=t[2]), orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
+
+
+def wait_until(predicate, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+@pytest.fixture
+def node(rig_config, tmp_path):
+    rig_config.perception.segmenter = "classical"
+    rig_config.perception.flow = "dis"
+    rig_config.perception.output_dir = tmp_path
+    stop = threading.Event()
+    thread = threading.Thread(target=run, args=(rig_config, "perception", stop), daemon=True)
+    thread.start()
+    with Bus.from_config(rig_config, "probe") as bus:
+        assert wait_until(lambda: "perception" in bus.alive_nodes(0.5), 10.0)
+        yield bus
+    stop.set()
+    thread.join(timeout=10)
+    assert not thread.is_alive()
+
+
+def test_masks_sweep_and_tracking_over_the_bus(node, tmp_path):
+    bus = node
+    masks, motions, health = [], [], []
+    bus.subscriber("us/bone_mask", BoneMask, masks.append)
+    bus.subscriber("perception/l1_motion", RegionMotion, motions.append)
+    bus.subscriber("perception/health", NodeHealth, health.append)
+    frames = bus.publisher("frame", UsFrame, node="us")
+    states = bus.publisher("state", RobotState, node="robot")
+    time.sleep(0.5)
+    tex = cv2.GaussianBlur(np.random.default_rng(0).rayleigh(1, (160, 200)).astype(np.float32), (0, 0), 1.0) * 70
+    t0 = time.time_ns()
+
+    def send(i: int) -> None:
+        stamp = t0 + i * 33_000_000
+        for k in range(-1, 2):  # robot states around the frame's stamp: the probe moves 1 mm per frame in z
+            states.put(RobotState(stamp_ns=stamp + k * 10_000_000, T_R_F=pose_msg(make_T(t=[0, 0, 1e-3 * (i + k / 3)]))))
+        image = frame(i, tex)
+        frames.put(UsFrame(stamp_ns=stamp, frame_counter=i, width=image.shape[1], height=image.shape[0],
+                           spacing_x=SPACING[0], spacing_y=SPACING[1], data=image.tobytes()))
+        time.sleep(0.06)
+
+    assert bus.call("perception", "sweep_start", SimpleRequest(), CommandReply).accepted
+    for i in range(12):
+        send(i)
+    assert wait_until(lambda: len(masks) >= 10)
+    reply = bus.call("perception", "sweep_stop", SimpleRequest(reason="s1"), CommandReply, timeout_s=10)
+    assert reply.accepted, reply.reason
+    cloud = read_ply(tmp_path / "s1.ply")
+    assert len(cloud) > 500 and (tmp_path / "s1.nrrd").exists()
+    # the frames were 1 mm apart in z (with an identity chain, C = R): the cloud spans the sweep
+    assert 0.008 < np.ptp(cloud.points_m[:, 2]) < 0.013
+    m = masks[-1]
+    labels = np.frombuffer(m.labels, np.uint8).reshape(m.height, m.width)
+    assert m.method == "classical" and set(np.unique(labels)) <= {0, 255} and (labels == 255).sum() > 50
+    rejected = bus.call("perception", "sweep_stop", SimpleRequest(), CommandReply)
+    assert not rejected.accepted and "no sweep" in rejected.reason
+
+    assert bus.call("perception", "track_start", SimpleRequest(), CommandReply).accepted
+    for i in range(12, 20):
+        send(i)
+    assert wait_until(lambda: len(motions) >= 5)
+    last = motions[-1]
+    assert last.valid and last.level == "L1" and last.method == "dis"
+    assert last.total.x == pytest.approx(len(motions) * SPACING[0], rel=0.35)  # 1 px per frame, right
+
+    # a frame whose size does not match its bytes: counted, the node keeps going
+    frames.put(UsFrame(stamp_ns=time.time_ns(), frame_counter=99, width=100, height=100, data=b"\0" * 10))
+    send(20)
+    assert wait_until(lambda: health and health[-1].counters.get("decode_errors", 0) >= 1, 5.0)
+    assert bus.call("perception", "track_stop", SimpleRequest(), CommandReply).accepted
