@@ -117,6 +117,14 @@ def test_occupancy_volume_matches_the_mesh_volume(anatomy):
         assert np.percentile(on_surface, 99) < 0.1e-3 and on_surface.max() < 0.5e-3  # metres
 
 
+def test_neighbouring_procedural_vertebrae_do_not_intersect(anatomy):
+    fields = anatomy.fields()
+    for upper, lower in zip(anatomy.levels[:-1], anatomy.levels[1:], strict=True):
+        inside = np.argwhere(fields[upper].sdf < 0) * fields[upper].spacing_m + fields[upper].origin_m
+        in_lower = inside + anatomy.T_P_L0[upper][:3, 3] - anatomy.T_P_L0[lower][:3, 3]
+        assert not fields[lower].inside(in_lower.astype(np.float32)).any(), (upper, lower)
+
+
 def test_bone_occupancy_at_ground_truth_positions(phantom, anatomy):
     for direction in ("neutral", *DIRECTIONS):
         poses = phantom.pose_at(direction, 1.0)

@@ -130,7 +130,7 @@ def cbct_slices(volume, out_png: str | Path) -> Path:
         ax.set_ylabel(f"{'xyz'[b]}_C (mm)")
         ax.set_title(title)
     fig.colorbar(im, ax=axes, shrink=0.7, label="HU")
-    fig.suptitle(f"simulated CBCT, {h:.2f} mm voxels, shape {tuple(n)}, RAS frame C")
+    fig.suptitle(f"simulated CBCT, {h:.2f} mm voxels, shape {tuple(int(v) for v in n)}, RAS frame C")
     out_png = Path(out_png)
     fig.savefig(out_png, dpi=80)
     plt.close(fig)

@@ -159,7 +159,7 @@ def _vertebra_sdf(x: np.ndarray, y: np.ndarray, z: np.ndarray, m: Morphometry) -
     z_ped = 0.2 * hz * 2 * 0.5
     x_junction = x_wall - 0.6 * scd
     x_mid = x_wall - scd - 3.0 * MM
-    lam_top, lam_bottom = z_ped + 1.0 * MM, -hz + 1.0 * MM
+    lam_top, lam_bottom = z_ped + 3.0 * MM, -hz + 1.0 * MM
     shape = body
     for side in (1.0, -1.0):
         pedicle = _round_box(
