@@ -4,7 +4,8 @@ Each FRI cycle the loop decodes the controller's monitoring message into a `Moni
 the `JointCommand` from the position to hold, lets every `Controller` of its chain update the command
 in order (a trajectory first, then e.g. a force controller, the safety supervisor last), limits the
 step and sends it. Controllers are told when commanding becomes active and when it ends, so that
-none of them ever resumes a stale plan. `Observer`s run after the command is on the wire.
+none of them ever resumes a stale plan. After the command is on the wire, `Estimator`s (kinematics,
+probe force: read by controllers in the next cycle) and then `Observer`s (state publishing) run.
 """
 
 from __future__ import annotations

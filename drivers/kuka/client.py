@@ -59,7 +59,8 @@ class FriClientStats:
     quality_changes: int = 0
     session_changes: int = 0
     step_clamps: int = 0       # commands shortened by the step limit
-    trips: int = 0             # SafetyTrip raised by a controller
+    trips: int = 0             # SafetyTrip raised by a controller (or a controller failing)
+    callback_errors: int = 0   # estimators or observers that raised (logged, the loop goes on)
     max_processing_ns: int = 0
     processing_ns: np.ndarray = field(default_factory=lambda: np.zeros(STATS_RING, dtype=np.int64))
 
@@ -192,7 +193,8 @@ class FriClient:
                 if max_cycles is not None and self.stats.cycles - start_cycles >= max_cycles:
                     return
                 if self.step() and self.stats.replies % self.gc_every == 0:
-                    gc.collect(0)
+                    # right after a send, young generations only: tens of microseconds
+                    gc.collect(1 if self.stats.replies % (10 * self.gc_every) == 0 else 0)
 
     def step(self) -> bool:
         """Receives one monitoring message and answers it; False when none came or it was dropped."""
@@ -219,13 +221,22 @@ class FriClient:
                                                    self.command.torque, self.command.wrench), addr)
             self._record(time.perf_counter_ns() - t0, state)
         for estimator in self._estimators:  # after the send: their results serve the next cycle
-            estimator(state, self._period_s)
+            self._call(estimator, state, self._period_s)
         if not replied:
             return False
         for observer, every in self._observers:
             if self.stats.replies % every == 0 or self._changed:
-                observer(state, self.command)
+                self._call(observer, state, self.command)
         return True
+
+    def _call(self, callback: Estimator | Observer, *args: object) -> None:
+        """Runs a callback of the loop; its failure is logged and counted, never the loop's end."""
+        try:
+            callback(*args)  # type: ignore[arg-type]
+        except Exception:
+            self.stats.callback_errors += 1
+            if self.stats.callback_errors <= 10 or self.stats.callback_errors % 1000 == 0:
+                log.exception("FRI loop callback %r failed (%d so far)", callback, self.stats.callback_errors)
 
     def _accept(self, data: bytes) -> bool:
         """Decodes into the scratch sample and swaps it in when it is new and sane."""
@@ -303,6 +314,10 @@ class FriClient:
                     controller.update(state, cmd, self._period_s)
             except SafetyTrip as trip:
                 self._trip(trip.reason)
+                cmd.q[:] = self._last_sent
+            except Exception as err:  # a broken controller holds the arm like a trip, with its error
+                log.exception("FRI controller failed")
+                self._trip(f"controller failed: {type(err).__name__}: {err}")
                 cmd.q[:] = self._last_sent
         self._limit(cmd.q)
 

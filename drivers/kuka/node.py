@@ -283,6 +283,7 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
                                     reason="already commanding")
             if node.fault is not None:
                 node.restart_loop(stop)
+            node.client.rearm()  # a chain held by a safety trip starts again from the held position
             node.open_session(stop, wait_s=5.0)
             return CommandReply(stamp_ns=time.time_ns(), accepted=True, done=True)
 

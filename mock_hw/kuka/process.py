@@ -96,6 +96,10 @@ def _serve(conn: Any, options: EmulatorOptions) -> None:
     from spinemotion.mock_hw.kuka.controller import ReplyStats
     from spinemotion.mock_hw.kuka.sunrise_server import SunriseServer
 
+    if options.realtime_priority > 1:
+        # Every thread that may hold the interpreter lock (pipe, Sunrise server) runs SCHED_FIFO too,
+        # below the loop: a preempted SCHED_OTHER lock holder would stall the loop (priority inversion).
+        apply_realtime(options.realtime_priority - 1)
     emulator = _build(options)
     server = SunriseServer(emulator).start()
     stop = threading.Event()
