@@ -204,6 +204,17 @@ def test_silence_of_200_ms_stops_commanding_with_a_clear_error(emulator: Emulato
         r.client.step()  # a faulted client refuses to run on
 
 
+def test_delay_beyond_the_period_makes_replies_late_and_ends_commanding(emulator: EmulatorProcess,
+                                                                        model: LbrModel) -> None:
+    with rig(emulator, model, [HoldController()]) as r:
+        assert r.wait_for(lambda: r.client.active)
+        emulator.set_faults(delay_s=1.5 * PERIOD_S)  # every answer arrives after its cycle
+        assert r.wait_for(lambda: not r.client.active, timeout_s=2.0)
+        stats = emulator.stats()
+        assert stats["missing"] + stats["late"] > 10 and "quality dropped" in stats["error"]
+        assert not r.errors  # the client still hears the controller: no fault, just no commanding
+
+
 def test_bad_datagrams_are_counted_and_the_loop_keeps_going(emulator: EmulatorProcess,
                                                             model: LbrModel) -> None:
     with rig(emulator, model, [HoldController()]) as r:
