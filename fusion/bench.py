@@ -64,7 +64,7 @@ def bench_registration(
     phantom = make_phantom(settings, seed)
     perturbation = draw(noise, rng)
     rig = sim.make_rig(phantom, perturbation)
-    model = neutral_model(phantom, rig)
+    model = neutral_model(phantom, rig, settings)
     poses_P = phantom.pose_at(direction, 1.0)
     cloud = sweep_cloud(settings, phantom, poses_P, rig, perturbation, rng)
     params = RegistrationParams()

@@ -50,7 +50,14 @@ def load_params(path: Path | None):
 
 
 def _settings(
-    anatomy: str, seeds: str, max_bend_deg: float | None, directions: str, noise: str, path: str, **extra
+    anatomy: str,
+    seeds: str,
+    max_bend_deg: float | None,
+    directions: str,
+    noise: str,
+    path: str,
+    model_source: str = "mesh",
+    **extra,
 ):
     from spinemotion.fusion.evaluation import EvalSettings
 
@@ -59,6 +66,7 @@ def _settings(
         seeds=parse_seeds(seeds),
         max_bend_deg=max_bend_deg,
         directions=parse_list(directions),
+        model_source=model_source,
         noise=noise,
         path=path,
         **extra,
@@ -76,6 +84,9 @@ DIRECTIONS = typer.Option("left_lateral,right_lateral,flexion", "--directions")
 NOISE = typer.Option("realistic", "--noise", help="none, realistic or harsh (DESIGN.md's table)")
 PATH = typer.Option(
     "direct", "--path", help="direct (sampled surface) or e2e (B-mode, segmentation, compounding)"
+)
+MODEL_SOURCE = typer.Option(
+    "mesh", "--model-source", help="mesh (the phantom's meshes) or cbct (simulated CBCT, extracted)"
 )
 JSON_OUT = typer.Option(None, "--json", help="also write the JSON result here")
 
@@ -139,6 +150,7 @@ def register(groups) -> None:
         directions: str = DIRECTIONS,
         noise: str = NOISE,
         path: str = PATH,
+        model_source: str = MODEL_SOURCE,
         figures: Path | None = typer.Option(None, "--figures", help="write a PNG per direction"),
         params_file: Path | None = typer.Option(None, "--params"),
         json_out: Path | None = JSON_OUT,
@@ -147,7 +159,7 @@ def register(groups) -> None:
         from spinemotion.benchio import emit
         from spinemotion.fusion.evaluation import paper_table, run_registration
 
-        settings = _settings(anatomy, seeds, max_bend_deg, directions, noise, path)
+        settings = _settings(anatomy, seeds, max_bend_deg, directions, noise, path, model_source)
         result = run_registration(settings, load_params(params_file))
         if figures is not None:
             from spinemotion.fusion.figures import registration_figures
@@ -166,6 +178,7 @@ def register(groups) -> None:
         directions: str = DIRECTIONS,
         noise: str = NOISE,
         path: str = PATH,
+        model_source: str = MODEL_SOURCE,
         fractions: str = typer.Option("0.3,0.6,0.85", "--fractions", help="intermediate bends"),
         params_file: Path | None = typer.Option(None, "--params"),
         json_out: Path | None = JSON_OUT,
@@ -181,6 +194,7 @@ def register(groups) -> None:
             directions,
             noise,
             path,
+            model_source,
             fractions=[float(f) for f in parse_list(fractions)],
         )
         result = run_motion(settings, load_params(params_file))

@@ -57,6 +57,10 @@ class EvalSettings(BaseModel):
     directions: list[str] = Field(default_factory=lambda: list(BEND_DIRECTIONS))
     noise: str = "realistic"
     path: str = Field("direct", pattern="^(direct|e2e)$")
+    model_source: str = Field(
+        "mesh", pattern="^(cbct|mesh)$"
+    )  # the phantom's meshes, or from a simulated CBCT
+    cbct_spacing_m: float = Field(1.0e-3, gt=0)
     fractions: list[float] = Field(default_factory=lambda: [0.3, 0.6, 0.85])  # motion: intermediate bends
     intermediate_fraction: float = Field(0.5, gt=0, lt=1)  # the paper's variant
     flow_noise_m: float = Field(0.05e-3, ge=0)  # white noise of the integrated displacement per frame
@@ -143,8 +147,18 @@ def make_phantom(settings: EvalSettings, seed: int):
     )
 
 
-def neutral_model(phantom, rig: sim.Rig) -> SpineModel:
-    """The CBCT model of the neutral phantom: its meshes in C (RAS: anterior is +y)."""
+def neutral_model(phantom, rig: sim.Rig, settings: EvalSettings | None = None) -> SpineModel:
+    """The spine model of the neutral phantom in C (RAS: anterior is +y).
+
+    `model_source="mesh"` (default) takes the phantom's neutral meshes as the segmented CBCT model;
+    "cbct" scans the neutral phantom with the CBCT simulator and extracts the model from the volume
+    as `spinemotion cbct-model` does (cached per anatomy and seed). The automatic separation works
+    when neighbours do not touch (the procedural phantom) but not on anatomies whose facet joints
+    touch in the neutral pose (the shared lumbar meshes), hence the default.
+    """
+    if settings is not None and settings.model_source == "cbct":
+        seed = phantom.seed if settings.anatomy.startswith("procedural") else 0
+        return _cbct_model(settings.anatomy, seed, settings.cbct_spacing_m, phantom)
     meshes_C = {}
     for level in phantom.levels:
         mesh = phantom.anatomy.mesh_in_P(level)
@@ -153,6 +167,28 @@ def neutral_model(phantom, rig: sim.Rig) -> SpineModel:
     return model_from_meshes_C(
         meshes_C, np.array([0.0, 1.0, 0.0]), source=f"phantom {phantom.anatomy.source}"
     )
+
+
+_CBCT_MODELS: dict[tuple, SpineModel] = {}
+
+
+def _cbct_model(anatomy: str, seed: int, spacing: float, phantom) -> SpineModel:
+    import tempfile
+
+    from spinemotion.mock_hw import cbct
+
+    from .cbct_model import CbctModelParams, extract_model
+
+    key = (anatomy, seed, spacing)
+    if key not in _CBCT_MODELS:
+        volume = cbct.simulate(phantom, phantom.neutral(), spacing_m=spacing, with_meshes=False)
+        with tempfile.TemporaryDirectory() as folder:
+            paths = volume.write(folder)
+            model, _ = extract_model(paths["nifti"], params=CbctModelParams(level_names=list(phantom.levels)))
+        if len(_CBCT_MODELS) > 8:
+            _CBCT_MODELS.clear()
+        _CBCT_MODELS[key] = model
+    return _CBCT_MODELS[key]
 
 
 def score(
@@ -191,7 +227,7 @@ def registration_trial(
     phantom = make_phantom(settings, seed)
     perturbation = draw(settings.noise, rng)
     rig = sim.make_rig(phantom, perturbation)
-    model = neutral_model(phantom, rig)
+    model = neutral_model(phantom, rig, settings)
     poses_P = phantom.pose_at(direction, 1.0)
     cloud = sweep_cloud(settings, phantom, poses_P, rig, perturbation, rng)
     result = register(model, cloud, direction, params, initial_offset=perturbation.T_coarse_offset)

@@ -129,7 +129,7 @@ class InPlaneObserver:
 class KalmanParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    process_accel: float = Field(2.0, gt=0)  # white-noise acceleration of s, 1/s^2 (spectral)
+    process_accel: float = Field(0.2, gt=0)  # variance of the white-noise acceleration of s, 1/s^4
     displacement_sigma: float = Field(0.3e-3, gt=0)  # measurement noise of the displacement, m
     initial_variance: float = Field(0.05, gt=0)
 

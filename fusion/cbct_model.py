@@ -1,0 +1,322 @@
+"""CBCT volume -> the neutral spine model: one surface mesh and local frame per vertebra, in C.
+
+Steps (the paper did them in 3D Slicer): read the volume (NIfTI through nibabel, NRRD through pynrrd,
+DICOM through pydicom when installed) with its world frame as C (RAS, metres); threshold bone (Otsu
+on the non-air voxels unless a threshold is given); fill each bone's interior (a cortical shell
+around darker trabecular bone); separate the vertebrae by connected components and split any
+component that spans several vertebrae at the thinnest cross-section along the spine axis (discs
+are where neighbours touch least), or take a label map instead; extract each surface by marching
+cubes on the intensities (partial volume places it between voxels), smooth (Taubin, which does not
+shrink) and decimate (quadric); give each its frame (`spine_model.local_frame`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from pydantic import BaseModel, ConfigDict, Field
+from scipy import ndimage
+
+from spinemotion.errors import ConfigError
+
+from .spine_model import SpineModel, model_from_meshes_C
+
+_RAS_FROM = {
+    "right": 1.0,
+    "left": -1.0,
+    "anterior": 1.0,
+    "posterior": -1.0,
+    "superior": 1.0,
+    "inferior": -1.0,
+}
+
+
+class CbctModelParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    threshold_hu: float | None = None  # None: Otsu over the voxels above air
+    surface_hu: float | None = None  # None: half way from soft tissue to cortical bone
+    min_volume_m3: float = Field(2e-6, gt=0)  # smaller bone pieces are noise (2 cm^3)
+    level_names: list[str] | None = None  # top to bottom; default L1... counted up to L5
+    expected_levels: int | None = Field(None, ge=3)
+    smoothing_iterations: int = Field(10, ge=0)
+    target_faces: int = Field(20000, ge=500)
+
+
+def read_volume(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(voxel data, affine from voxel index to RAS millimetres) of a NIfTI, NRRD or DICOM volume."""
+    path = Path(path)
+    name = path.name.lower()
+    if not path.exists():
+        raise ConfigError(f"volume {path} does not exist")
+    if path.is_dir():
+        return _read_dicom(path)
+    if name.endswith((".nii", ".nii.gz")):
+        import nibabel as nib
+
+        try:
+            image = nib.load(str(path))
+            return np.asanyarray(image.dataobj), np.asarray(image.affine, dtype=float)
+        except Exception as err:  # nibabel raises its own ImageFileError, OSError, ValueError ...
+            raise ConfigError(f"{path}: cannot read NIfTI: {err}") from err
+    if name.endswith((".nrrd", ".nhdr")):
+        return _read_nrrd(path)
+    raise ConfigError(
+        f"{path}: unknown volume format (expected .nii, .nii.gz, .nrrd, .nhdr or a DICOM folder)"
+    )
+
+
+def _read_nrrd(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    import nrrd
+
+    try:
+        data, header = nrrd.read(str(path))
+        directions = np.asarray(header["space directions"], dtype=float)
+        origin = np.asarray(header["space origin"], dtype=float)
+        space = str(header.get("space", "right-anterior-superior")).lower()
+    except Exception as err:  # pynrrd raises NRRDError, KeyError, ValueError
+        raise ConfigError(f"{path}: cannot read NRRD with space directions and origin: {err}") from err
+    aliases = {
+        "ras": "right-anterior-superior",
+        "lps": "left-posterior-superior",
+        "las": "left-anterior-superior",
+    }
+    words = aliases.get(space, space).split("-")
+    if len(words) != 3 or any(w not in _RAS_FROM for w in words):
+        raise ConfigError(
+            f"{path}: NRRD space {space!r} is not an anatomical space like right-anterior-superior"
+        )
+    to_ras = np.diag([_RAS_FROM[w] for w in words])
+    affine = np.eye(4)
+    affine[:3, :3] = to_ras @ directions.T
+    affine[:3, 3] = to_ras @ origin
+    return data, affine
+
+
+def _read_dicom(folder: Path) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        import pydicom
+    except ImportError as err:
+        raise ConfigError(
+            f"{folder}: reading DICOM needs pydicom (pip install pydicom), or convert the "
+            "series to NIfTI first (dcm2niix)"
+        ) from err
+    slices = []
+    for file in sorted(folder.iterdir()):
+        try:
+            ds = pydicom.dcmread(str(file))
+            slices.append((ds, np.asarray(ds.ImagePositionPatient, dtype=float)))
+        except Exception:  # not every file in a folder is an image slice
+            continue
+    if len(slices) < 2:
+        raise ConfigError(f"{folder}: fewer than two DICOM image slices")
+    ds0 = slices[0][0]
+    row, col = (
+        np.asarray(ds0.ImageOrientationPatient[:3], float),
+        np.asarray(ds0.ImageOrientationPatient[3:], float),
+    )
+    normal = np.cross(row, col)
+    slices.sort(key=lambda item: float(item[1] @ normal))
+    spacing = np.asarray(ds0.PixelSpacing, dtype=float)
+    step = slices[1][1] - slices[0][1]
+    data = np.stack(
+        [
+            s.pixel_array * float(getattr(s, "RescaleSlope", 1)) + float(getattr(s, "RescaleIntercept", 0))
+            for s, _ in slices
+        ],
+        axis=-1,
+    ).transpose(1, 0, 2)  # (column, row, slice)
+    affine_lps = np.eye(4)
+    affine_lps[:3, 0], affine_lps[:3, 1], affine_lps[:3, 2] = row * spacing[1], col * spacing[0], step
+    affine_lps[:3, 3] = slices[0][1]
+    return data, np.diag([-1.0, -1.0, 1.0, 1.0]) @ affine_lps
+
+
+def otsu_threshold(data: np.ndarray) -> float:
+    """Otsu's threshold over the voxels above air (skimage), so air does not take one of the classes."""
+    from skimage.filters import threshold_otsu
+
+    values = data[data > -500].astype(np.float32)
+    if values.size < 100:
+        raise ConfigError("volume has almost no voxels above air; cannot find a bone threshold")
+    return float(threshold_otsu(values))
+
+
+def surface_level(data: np.ndarray, bone: np.ndarray, threshold: float) -> float:
+    """Iso-level of the bone surface: halfway between soft tissue and cortical bone.
+
+    A blurred edge crosses its half height where the true surface is; the segmentation threshold
+    (Otsu) sits lower, between soft tissue and the mix of cortical and trabecular bone, and would put
+    the surface outside. Soft tissue is the median of the non-bone voxels above air, cortical bone
+    the 90th percentile of the bone voxels.
+    """
+    soft = data[(~bone) & (data > -500) & (data < threshold)]
+    if soft.size < 100 or not bone.any():
+        return threshold
+    return float(0.5 * (np.median(soft) + np.percentile(data[bone], 90)))
+
+
+def _superior_index(affine: np.ndarray) -> tuple[int, float]:
+    """The voxel axis most aligned with RAS superior, and its sign."""
+    axis = int(np.argmax(np.abs(affine[2, :3])))
+    return axis, float(np.sign(affine[2, axis]))
+
+
+def separate_vertebrae(bone: np.ndarray, affine: np.ndarray, params: CbctModelParams) -> np.ndarray:
+    """Label image of the vertebrae, 1 = the top one.
+
+    Neighbours touch (facet joints, blur), and their processes overlap along the spine axis, so no
+    plane separates them. The vertebral bodies do separate: they are the thickest bone, with a disc
+    between each pair, so the cores where the distance to the background exceeds a level t are the
+    bodies once t is large enough. t rises until there are as many cores as vertebrae (or, with no
+    count given, as many as the most it ever finds); a watershed of the distance map seeded from the
+    cores then gives every bone voxel to its vertebra, with boundaries along the narrowest bridges.
+    """
+    from skimage.segmentation import watershed
+
+    spacing_mm = np.sqrt((affine[:3, :3] ** 2).sum(axis=0))
+    voxel_m3 = float(np.prod(spacing_mm)) * 1e-9
+    solid = ndimage.binary_fill_holes(bone)
+    pieces, count = ndimage.label(solid)
+    sizes = ndimage.sum_labels(np.ones_like(pieces), pieces, index=np.arange(1, count + 1))
+    keep = np.isin(pieces, 1 + np.flatnonzero(sizes * voxel_m3 >= params.min_volume_m3))
+    if not keep.any():
+        raise ConfigError("no bone piece large enough for a vertebra; check the threshold")
+    distance = ndimage.distance_transform_edt(keep, sampling=spacing_mm)
+    cores = _body_cores(distance, voxel_m3, params)
+    regions = watershed(-distance, cores, mask=keep)
+    axis, sign = _superior_index(affine)
+    ids = [i for i in np.unique(regions) if i > 0]
+    heights = ndimage.mean(np.indices(regions.shape)[axis], regions, index=ids)
+    out = np.zeros(bone.shape, dtype=np.uint8)
+    for rank, i in enumerate(np.array(ids)[np.argsort(-sign * np.asarray(heights))], start=1):
+        out[regions == i] = rank
+    return out
+
+
+def _body_cores(distance: np.ndarray, voxel_m3: float, params: CbctModelParams) -> np.ndarray:
+    """Markers of the vertebral bodies: components of distance > t for a level t (mm).
+
+    With a known count, the first t that yields that many cores (the largest ones). Without, the
+    count that persists over the widest range of t (bodies stay separate over a long range; process
+    fragments come and go), and the cores at the middle of that range.
+    """
+    min_core = 0.05 * params.min_volume_m3 / voxel_m3
+    found: list[tuple[int, np.ndarray]] = []
+    for t in np.arange(1.0, 20.0, 0.5):  # bounded: 38 levels
+        labels, count = ndimage.label(distance > t)
+        if count == 0:
+            break
+        sizes = ndimage.sum_labels(np.ones_like(labels), labels, index=np.arange(1, count + 1))
+        big = 1 + np.flatnonzero(sizes >= min_core)
+        if params.expected_levels is not None and len(big) >= params.expected_levels:
+            big = big[np.argsort(-sizes[big - 1])][: params.expected_levels]
+            return np.where(np.isin(labels, big), labels, 0)
+        found.append((len(big), np.where(np.isin(labels, big), labels, 0)))
+    runs = [(n, i) for i, (n, _) in enumerate(found) if n >= 3]
+    if params.expected_levels is not None or not runs:
+        best = max((n for n, _ in found), default=0)
+        raise ConfigError(
+            f"could separate only {best} vertebrae"
+            + (f", expected {params.expected_levels}" if params.expected_levels else "")
+            + "; give a label map (--labels) or check the threshold"
+        )
+    best_len, best_mid, start = 0, 0, 0
+    for i in range(1, len(found) + 1):
+        if i == len(found) or found[i][0] != found[start][0]:
+            if found[start][0] >= 3 and i - start > best_len:
+                best_len, best_mid = i - start, (start + i - 1) // 2
+            start = i
+    return found[best_mid][1]
+
+
+def surface(
+    data: np.ndarray, region: np.ndarray, threshold: float, affine: np.ndarray, params: CbctModelParams
+) -> trimesh.Trimesh:
+    """The outer bone surface of one vertebra in C (metres): marching cubes at the threshold.
+
+    The filled interior is forced above the threshold so the darker trabecular core adds no inner
+    surface; outside the vertebra's own region everything is forced below, so neighbours stay out.
+    """
+    from skimage.measure import marching_cubes
+
+    solid = ndimage.binary_fill_holes(region)
+    near = ndimage.binary_dilation(solid, iterations=2)
+    field = np.where(near, data.astype(np.float32), np.float32(threshold - 1000.0))
+    field[ndimage.binary_erosion(solid, iterations=1)] = np.float32(threshold + 1000.0)
+    box = [slice(max(s.start - 2, 0), s.stop + 2) for s in ndimage.find_objects(near.astype(np.uint8))[0]]
+    sub = np.pad(field[tuple(box)], 1, constant_values=threshold - 1000.0)
+    verts, faces, _, _ = marching_cubes(sub, level=threshold)
+    verts += np.array([b.start for b in box]) - 1.0
+    mesh = trimesh.Trimesh(verts @ affine[:3, :3].T * 1e-3 + affine[:3, 3] * 1e-3, faces, process=True)
+    pieces = mesh.split(only_watertight=False)
+    if len(pieces) > 1:
+        mesh = max(pieces, key=lambda m: len(m.faces))
+    if params.smoothing_iterations:
+        trimesh.smoothing.filter_taubin(mesh, iterations=params.smoothing_iterations)
+    if len(mesh.faces) > params.target_faces:
+        mesh = mesh.simplify_quadric_decimation(face_count=params.target_faces)
+    trimesh.repair.fix_normals(mesh)
+    if mesh.is_watertight and mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def default_level_names(count: int) -> list[str]:
+    """L1... for up to five vertebrae counted from the bottom at L5; more get T12, T11, ... above."""
+    names = [f"L{5 - i}" for i in range(min(count, 5))][::-1]
+    extra = [f"T{12 - i}" for i in range(count - len(names))][::-1]
+    return extra + names
+
+
+def extract_model(
+    volume_path: str | Path, labels_path: str | Path | None = None, params: CbctModelParams | None = None
+) -> tuple[SpineModel, dict]:
+    """The spine model of a CBCT volume, and a report of what was found."""
+    params = params or CbctModelParams()
+    data, affine = read_volume(volume_path)
+    data = np.asarray(data, dtype=np.float32)
+    threshold = params.threshold_hu if params.threshold_hu is not None else otsu_threshold(data)
+    if labels_path is not None:
+        labels_raw, label_affine = read_volume(labels_path)
+        if labels_raw.shape != data.shape or not np.allclose(label_affine, affine, atol=1e-3):
+            raise ConfigError(f"{labels_path}: label map does not match the volume's grid")
+        labels = _order_labels(np.asarray(labels_raw).astype(np.int32), affine)
+    else:
+        bone = ndimage.binary_opening(data > threshold, iterations=1)
+        if params.expected_levels is None and params.level_names:
+            params = params.model_copy(update={"expected_levels": len(params.level_names)})
+        labels = separate_vertebrae(bone, affine, params)
+    count = int(labels.max())
+    names = params.level_names or default_level_names(count)
+    if len(names) != count:
+        raise ConfigError(f"found {count} vertebrae but {len(names)} level names were given: {names}")
+    level = surface_level(data, labels > 0, threshold) if params.surface_hu is None else params.surface_hu
+    meshes = {
+        name: surface(data, labels == k, level, affine, params) for k, name in enumerate(names, start=1)
+    }
+    model = model_from_meshes_C(meshes, np.array([0.0, 1.0, 0.0]), source=str(volume_path))
+    report = {
+        "threshold_hu": threshold,
+        "surface_hu": level,
+        "vertebrae": count,
+        "levels": names,
+        "labels_from": "label map" if labels_path is not None else "threshold + components + splitting",
+        "faces": {k: len(m.faces) for k, m in meshes.items()},
+    }
+    return model, report
+
+
+def _order_labels(labels: np.ndarray, affine: np.ndarray) -> np.ndarray:
+    """Relabels any label ids (TotalSegmentator's, say) as 1 = top ... n = bottom."""
+    axis, sign = _superior_index(affine)
+    ids = [i for i in np.unique(labels) if i > 0]
+    if len(ids) < 3:
+        raise ConfigError(f"label map has {len(ids)} labels; a spine model needs three or more")
+    heights = {i: np.nonzero(labels == i)[axis].mean() for i in ids}
+    out = np.zeros(labels.shape, dtype=np.uint8)
+    for rank, i in enumerate(sorted(ids, key=lambda i: -sign * heights[i]), start=1):
+        out[labels == i] = rank
+    return out
