@@ -18,14 +18,15 @@ from spinemotion.drivers.kuka.base import HoldController, JointCommand
 from spinemotion.drivers.kuka.client import FriClient
 from spinemotion.drivers.kuka.controllers import JointTrajectoryController, StateEstimator
 from spinemotion.drivers.kuka.protocol import MonitoringSample, SafetyState, SessionState
-from spinemotion.drivers.kuka.realtime import apply_realtime, fifo_permitted
+from spinemotion.drivers.kuka.realtime import apply_realtime, fifo_permitted, realtime_thread
 from spinemotion.drivers.kuka.sunrise import SunriseChannel
 from spinemotion.errors import CommandRejected, DeviceTimeoutError, SafetyTrip
 from spinemotion.mock_hw.kuka.process import EmulatorOptions, EmulatorProcess
 
 MAX_STEP = 0.002  # rad per cycle, the rig config's default
 # The machine running the suite is shared: both loops ask for SCHED_FIFO, as on a rig (ignored where
-# it is not permitted; drivers.kuka.realtime says so in its notes).
+# it is not permitted; drivers.kuka.realtime says so in its notes), and so does the test's own thread
+# while a loop runs, since it shares the loop's interpreter lock.
 RT_PRIORITY = 50
 # Without SCHED_FIFO a 1 ms loop in Python misses cycles on a loaded machine; 5 ms keeps the tests
 # meaningful there (the 1 ms figures come from `spinemotion bench fri`).
@@ -90,6 +91,8 @@ def rig(emulator: EmulatorProcess, model: LbrModel, controllers=(), period_s: fl
 
     thread = threading.Thread(target=loop, daemon=True)
     thread.start()
+    main_thread = realtime_thread(RT_PRIORITY - 1 if RT_PRIORITY > 1 else 0)
+    main_thread.__enter__()
     try:
         channel.connect()
         try:
@@ -112,6 +115,7 @@ def rig(emulator: EmulatorProcess, model: LbrModel, controllers=(), period_s: fl
         emulator.clear_contact()
         emulator.acknowledge_safety()
         sys.setswitchinterval(switch)
+        main_thread.__exit__(None, None, None)
 
 
 @pytest.mark.parametrize("period_s", sorted({PERIOD_S, 0.005}))

@@ -263,9 +263,17 @@ class RobotNode:
 
 
 def run(config: RigConfig, name: str, stop: threading.Event) -> None:
+    from spinemotion.drivers.kuka.realtime import apply_realtime
     from spinemotion.msgs import CommandReply, MoveToRequest, SimpleRequest
     from spinemotion.node import NodeRuntime
 
+    priority = config.robot.realtime_priority
+    if priority > 1:
+        # Every thread of this process that takes the interpreter lock (Zenoh callbacks, command
+        # handlers, health) is created from here and inherits SCHED_FIFO just below the loop, so a
+        # preempted lock holder cannot stall the loop behind other processes (priority inversion).
+        for note in apply_realtime(priority - 1):
+            log.info("robot (other threads): %s", note)
     holder: list[RobotNode] = []
     with NodeRuntime(config, name, counters=lambda: holder[0].counters() if holder else {}) as runtime:
         node = RobotNode(config, runtime)

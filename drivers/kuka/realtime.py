@@ -50,6 +50,22 @@ def apply_realtime(priority: int = 0, cpus: Sequence[int] = ()) -> list[str]:
     return notes
 
 
+@contextlib.contextmanager
+def realtime_thread(priority: int) -> Iterator[list[str]]:
+    """SCHED_FIFO at `priority` for the calling thread while inside, SCHED_OTHER again after.
+
+    For threads that share the interpreter lock with a SCHED_FIFO loop: preempted while holding the
+    lock, a SCHED_OTHER thread would stall the loop behind every other process (priority inversion).
+    """
+    notes = apply_realtime(priority) if priority > 0 else []
+    try:
+        yield notes
+    finally:
+        if priority > 0:
+            with contextlib.suppress(PermissionError, OSError, AttributeError):
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def prefer_loop_thread(switch_interval_s: float = 0.0002) -> None:
     """Shortens the GIL switch interval (default 5 ms) so a woken loop thread gets the GIL quickly."""
     sys.setswitchinterval(switch_interval_s)

@@ -89,6 +89,8 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
         surface = PlaneSurface(np.array([0.0, 0.0, float(args["plane_z"])]), np.array([0.0, 0.0, 1.0]))
         arm.contact = GelatinContact(surface, stiffness, damping)
     faults = FriFaults(**args.get("faults", {}))
+    if rc.realtime_priority > 1:  # the other threads just below the loop (see drivers.kuka.node)
+        apply_realtime(rc.realtime_priority - 1)
     with NodeRuntime(config, name) as runtime:
         world = BusWorld(runtime.bus)
         emulator = FriControllerEmulator(arm, model, host=rc.controller_host, world=world, faults=faults,
