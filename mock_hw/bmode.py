@@ -83,6 +83,17 @@ class BModeFrame:
     spurious_boxes: list[tuple[int, int, int, int]] = field(default_factory=list)  # r0, c0, r1, c1
 
 
+def _plane_to(A: np.ndarray, b: np.ndarray, points_U: np.ndarray) -> np.ndarray:
+    """(3, N) = A @ p + b for image points p = (x, y, 0), elementwise.
+
+    Written out because numpy's matmul hands (N, 3) @ (3, 3) to a multithreaded BLAS, which thrashes
+    when the process is pinned to one core (the B-mode goal is per core).
+    """
+    A, b = A.astype(np.float32), b.astype(np.float32)
+    x, y = points_U[:, 0], points_U[:, 1]
+    return np.stack([A[i, 0] * x + A[i, 1] * y + b[i] for i in range(3)])
+
+
 def probe_pose(
     phantom: Phantom,
     z_P: float,
@@ -285,8 +296,8 @@ class BModeSimulator:
             if c1 <= c0 or r1 <= r0:
                 continue
             block = grid[r0:r1:2, c0:c1].reshape(-1, 3)
-            T_L_U = (inv(poses[level]) @ T_P_U).astype(np.float32)
-            inside = fld.inside(block @ T_L_U[:3, :3].T + T_L_U[:3, 3]).reshape(-1, c1 - c0)
+            T_L_U = inv(poses[level]) @ T_P_U
+            inside = fld.inside(_plane_to(T_L_U[:3, :3], T_L_U[:3, 3], block).T).reshape(-1, c1 - c0)
             rows = np.where(inside.any(axis=0), np.argmax(inside, axis=0) * 2 + r0, H)
             better = rows < first[c0:c1]
             first[c0:c1] = np.where(better, rows, first[c0:c1])
@@ -400,12 +411,11 @@ class BModeSimulator:
         active = reflect.ravel() > 1e-6
         scatter = np.zeros(reflect.size, dtype=np.float32)
         if active.any():
-            points = self.tissue_U[active] @ T_P_U[:3, :3].T.astype(np.float32) + T_P_U[:3, 3].astype(
-                np.float32
-            )
-            rest = points + self._tissue_shift(T_P_U, poses)[active]
+            # texture coordinates of the tissue's rest position: R_tex (T_P_U p_U + shift)
+            coords = _plane_to(self.R_tex @ T_P_U[:3, :3], self.R_tex @ T_P_U[:3, 3], self.tissue_U[active])
+            coords += self._tissue_shift(T_P_U, poses)[:, active]
             scatter[active] = ndimage.map_coordinates(
-                self.texture, (rest @ self.R_tex.T).T, order=1, mode="grid-wrap", prefilter=False
+                self.texture, coords, order=1, mode="grid-wrap", prefilter=False
             )
         field_rf = scatter.reshape(reflect.shape) * (reflect * self.speckle_gain)
         near, far = self.k_lat_tissue
@@ -437,18 +447,19 @@ class BModeSimulator:
         return float(np.sqrt(np.mean(i * i + q * q)))
 
     def _tissue_shift(self, T_P_U, poses) -> np.ndarray:
-        """Rest minus current position of the tissue on the tissue grid, from a coarse 9x9 grid."""
+        """(3, N) rest minus current tissue position on the tissue grid, in texture units (coarse 9x9)."""
         H, Wt = self.probe.rows, len(self.tissue_lateral)
         rr, cc = np.meshgrid(self.coarse_rows, self.coarse_cols, indexing="ij")
         coarse_U = np.stack([cc.ravel() * self.dx, rr.ravel() * self.dy, 0 * rr.ravel()], axis=1)
         coarse_P = transform_points(T_P_U, coarse_U)
-        shift = (self.phantom.tissue_rest_points(coarse_P, poses) - coarse_P).astype(np.float32)
+        shift = (self.phantom.tissue_rest_points(coarse_P, poses) - coarse_P) @ self.R_tex.T  # texture units
+        shift = shift.astype(np.float32)
         shift = cv2.resize(
             shift.reshape(len(self.coarse_rows), len(self.coarse_cols), 3),
             (Wt, H),
             interpolation=cv2.INTER_LINEAR,
         )
-        return shift.reshape(-1, 3)
+        return np.ascontiguousarray(shift.reshape(-1, 3).T)
 
     def _lateral(self, image: np.ndarray) -> np.ndarray:
         """Lateral PSF of the bone echoes (unit-sum kernels: a long flat echo keeps its amplitude)."""

@@ -154,17 +154,20 @@ def run_bench(anatomy: str, seed: int, frames: int, cbct_spacing_m: float) -> di
             states = [phantom.pose_at("left_lateral", f) for f in np.linspace(0, 1, 8)]
             sim.render(probe_pose(phantom, float(z[0])), states[0])  # warm-up
             n = frames if size == 256 else max(frames // 4, 10)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for i in range(n):
                 sim.render(probe_pose(phantom, float(z[i * frames // n])), states[i % len(states)])
-            elapsed = time.perf_counter() - t0
+            elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
             result[f"bmode_fps_{size}"] = round(n / elapsed, 1)
             result[f"bmode_ms_per_frame_{size}"] = round(1e3 * elapsed / n, 2)
-        t0 = time.perf_counter()
+            # CPU time of this process on its one core: the rate when the core is not shared
+            result[f"bmode_fps_{size}_cpu_time"] = round(n / max(cpu, 1e-9), 1)
+        t0, c0 = time.perf_counter(), time.process_time()
         volume = cbct.simulate(
             phantom, phantom.pose_at("flexion", 1.0), spacing_m=cbct_spacing_m, with_meshes=False
         )
         result["cbct_seconds"] = round(time.perf_counter() - t0, 2)
+        result["cbct_cpu_seconds"] = round(time.process_time() - c0, 2)
         result["cbct_shape"] = list(volume.hu.shape)
         result["cbct_spacing_mm"] = cbct_spacing_m * 1e3
         import tempfile
@@ -173,7 +176,12 @@ def run_bench(anatomy: str, seed: int, frames: int, cbct_spacing_m: float) -> di
             t0 = time.perf_counter()
             volume.write(tmp)
             result["cbct_write_seconds"] = round(time.perf_counter() - t0, 2)
-        result["goals"] = {"bmode_fps_256_min": 60.0, "bmode_fps_256_met": result["bmode_fps_256"] >= 60.0}
+        result["load_average"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+        result["goals"] = {
+            "bmode_fps_256_min": 60.0,
+            "bmode_fps_256_met": result["bmode_fps_256"] >= 60.0,
+            "bmode_fps_256_cpu_time_met": result["bmode_fps_256_cpu_time"] >= 60.0,
+        }
         return result
     finally:
         cv2.setNumThreads(threads)
