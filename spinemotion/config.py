@@ -193,6 +193,17 @@ class PerceptionConfig(Section):
     sweep_max_frames: int = Field(3000, ge=10)  # frames kept for one sweep (bounded memory)
 
 
+class FusionConfig(Section):
+    """Registration results and live bend tracking (the fusion node); lengths m, angles rad."""
+
+    model_dir: Path | None = None              # spine model folder from `spinemotion cbct-model`
+    registrations: dict[str, Path] = Field(default_factory=dict)   # direction -> `spinemotion register` JSON
+    track_direction: str = "left_lateral"      # the bend followed during live tracking
+    process_accel: float = Field(0.2, gt=0)    # Kalman: variance of the white-noise acceleration of s
+    displacement_sigma: float = Field(0.3e-3, gt=0)   # Kalman: noise of the tracked displacement, m
+    manual_offsets: dict[str, list[float]] = Field(default_factory=dict)  # operator's driver offsets
+
+
 class RigConfig(Section):
     """A whole rig: which nodes run, where each device is, calibration, scan and safety."""
 
@@ -208,6 +219,7 @@ class RigConfig(Section):
     scan: ScanConfig = Field(default_factory=ScanConfig)
     safety: SafetyLimits = Field(default_factory=SafetyLimits)
     perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
+    fusion: FusionConfig = Field(default_factory=FusionConfig)
     source: Path | None = Field(None, exclude=True)          # the file it was read from
 
     @field_validator("rig")

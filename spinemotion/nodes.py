@@ -20,6 +20,7 @@ NodeMain = Callable[[RigConfig, str, threading.Event], None]
 NODES: dict[str, str] = {
     "recorder": "spinemotion.recording:run_node",
     "perception": "spinemotion.perception.node:run",
+    "fusion": "spinemotion.fusion.node:run",
     "foxglove": "spinemotion.foxglove_bridge:run_node",
     "mock_phantom": "spinemotion.mock_hw.phantom_node:run",
     "us": "spinemotion.drivers.us.node:run",

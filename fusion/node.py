@@ -1,0 +1,152 @@
+"""`spinemotion node fusion`: live bend tracking on the bus.
+
+Loads the spine model and the registration results named in the config's `fusion` section, then
+turns the tracked vertebra's integrated in-plane motion (`perception/l1_motion`, RegionMotion) into
+s with the Kalman filter and publishes `fusion/bend` (s, ds/dt, variance) and `fusion/vertebrae`
+(every vertebra's pose in C) per message. The held probe's image pose comes from `robot/state`
+through the calibration chain, at the first motion message of a tracking run. Bad messages are
+counted and skipped, never raised into the subscriber.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from spinemotion.config import RigConfig
+from spinemotion.errors import ConfigError, SpinemotionError
+from spinemotion.geometry import from_quat, to_quat
+from spinemotion.msgs import (
+    BendState,
+    Pose,
+    Quaternion,
+    RegionMotion,
+    RobotState,
+    Vector3,
+    VertebraPose,
+    VertebraPoses,
+)
+from spinemotion.node import NodeRuntime
+
+from .kinematics import KinematicModel
+from .spine_model import SpineModel, load_model
+from .tracking import BendTracker, InPlaneObserver, KalmanParams
+
+log = logging.getLogger(__name__)
+
+
+def pose_message(T: np.ndarray) -> Pose:
+    q, t = to_quat(T)
+    return Pose(
+        position=Vector3(x=t[0], y=t[1], z=t[2]), orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])
+    )
+
+
+def model_from_results(path: Path, spine: SpineModel) -> KinematicModel:
+    """The fitted kinematic model stored in a `spinemotion register` results file."""
+    try:
+        k = json.loads(path.read_text())["kinematic_model"]
+        return KinematicModel(
+            direction=k["direction"],
+            levels=tuple(k["levels"]),
+            T_C_L0=dict(spine.T_C_L0),
+            pivots={lv: np.asarray(p, float) for lv, p in k["pivots_m"].items()},
+            u=np.asarray(k["u"], float),
+            v=np.asarray(k["v"], float),
+            theta_max=float(k["theta_max_rad"]),
+            d_max=float(k["d_max_m"]),
+            attenuation={lv: float(a) for lv, a in k["attenuation"].items()},
+            s_max=float(k["s_max"]),
+            residuals={lv: np.asarray(E, float) for lv, E in k["residuals"].items()},
+        )
+    except (OSError, KeyError, TypeError, ValueError) as err:
+        raise ConfigError(f"{path}: not a registration results file with a kinematic_model: {err!r}") from err
+
+
+def _resolve(config: RigConfig, path: Path) -> Path:
+    base = config.source.parent if config.source is not None else Path.cwd()
+    return path if path.is_absolute() else (base / path).resolve()
+
+
+def run(config: RigConfig, name: str, stop: threading.Event) -> None:
+    from spinemotion.fusion.calibration import CalibrationChain
+
+    settings = config.fusion
+    if settings.model_dir is None or settings.track_direction not in settings.registrations:
+        raise ConfigError(
+            f"fusion: needs fusion.model_dir and fusion.registrations[{settings.track_direction!r}]"
+        )
+    spine = load_model(_resolve(config, settings.model_dir))
+    kin = model_from_results(_resolve(config, settings.registrations[settings.track_direction]), spine)
+    chain = CalibrationChain.from_config(config.calibration)
+    kalman = KalmanParams(
+        process_accel=settings.process_accel, displacement_sigma=settings.displacement_sigma
+    )
+    state: dict = {"T_R_F": None, "tracker": None, "bad": 0}
+    with NodeRuntime(config, name, counters=lambda: {"bad_messages": state["bad"]}) as runtime:
+        bus = runtime.bus
+        bend_pub = bus.publisher("bend", BendState)
+        poses_pub = bus.publisher("vertebrae", VertebraPoses)
+
+        def on_state(msg: RobotState) -> None:
+            q, p = msg.T_R_F.orientation, msg.T_R_F.position
+            state["T_R_F"] = from_quat([q.x, q.y, q.z, q.w], [p.x, p.y, p.z])
+
+        def on_motion(msg: RegionMotion) -> None:
+            try:
+                tracker = state["tracker"]
+                if tracker is None or msg.frame_counter <= 1:
+                    if state["T_R_F"] is None:
+                        raise SpinemotionError("no robot/state yet: the held probe's pose is unknown")
+                    observer = InPlaneObserver(spine, kin, chain.T_C_U(state["T_R_F"]))
+                    tracker = state["tracker"] = BendTracker(observer, kalman)
+                total = np.array([msg.total.x, msg.total.y]) if msg.valid else np.array([np.nan, np.nan])
+                estimate = tracker.update(int(msg.stamp_ns), total)
+            except (SpinemotionError, ValueError) as err:
+                state["bad"] += 1
+                log.warning("fusion: dropped perception/l1_motion %d: %s", msg.frame_counter, err)
+                return
+            bend_pub.put(
+                BendState(
+                    stamp_ns=estimate.stamp_ns,
+                    direction=kin.direction,
+                    s=estimate.s,
+                    s_rate=estimate.s_rate,
+                    variance=estimate.variance,
+                    displacement=float(np.linalg.norm(total)) if np.all(np.isfinite(total)) else 0.0,
+                    frame_counter=msg.frame_counter,
+                )
+            )
+            poses = tracker.poses()
+            poses_pub.put(
+                VertebraPoses(
+                    stamp_ns=estimate.stamp_ns,
+                    published_ns=time.time_ns(),
+                    frame_id="C",
+                    s=estimate.s,
+                    direction=kin.direction,
+                    vertebrae=[VertebraPose(level=lv, T_C_L=pose_message(T)) for lv, T in poses.items()],
+                )
+            )
+
+        bus.subscriber("robot/state", RobotState, on_state)
+        bus.subscriber("perception/l1_motion", RegionMotion, on_motion)
+        # publish the neutral model once so that perception can label vertebra-wise from the start
+        poses_pub.put(
+            VertebraPoses(
+                stamp_ns=time.time_ns(),
+                published_ns=time.time_ns(),
+                frame_id="C",
+                s=0.0,
+                direction=kin.direction,
+                vertebrae=[VertebraPose(level=lv, T_C_L=pose_message(T)) for lv, T in spine.T_C_L0.items()],
+            )
+        )
+        runtime.status = "running"
+        while not stop.wait(0.2):
+            pass
