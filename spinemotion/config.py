@@ -145,6 +145,18 @@ class ScanConfig(Section):
     contact_force: float = Field(5.0, gt=0, le=20.0)         # N
     approach_height: float = Field(0.03, gt=0)               # m above the surface before contact
     unattended: bool = True                                  # mock: the emulator bends the phantom
+    sweep_acceleration: float = Field(0.05, gt=0, le=1.0)    # m/s^2 along the line (Ruckig)
+    sweep_jerk: float = Field(0.5, gt=0, le=50.0)            # m/s^3
+    retract_height: float = Field(0.03, gt=0, le=0.2)        # m lifted along the probe axis after a sweep
+    force_damping: float = Field(200.0, gt=0)                # N s/m: admittance B (control/force.py)
+    force_mass: float = Field(2.0, ge=0)                     # kg: admittance M
+    force_source: Literal["estimate", "ft"] = "estimate"     # robot torque estimate or the CAN sensor
+    model: Path | None = None                                # neutral CBCT spine model (cbct-model folder)
+    sweep_margin: float = Field(0.015, ge=0)                 # m beyond the top and bottom level centres
+    surface_cover: float = Field(0.015, ge=0)                # m of soft tissue expected over the bone
+    bend_duration_s: float = Field(3.0, ge=0)                # mock: time the emulator takes to bend
+    tracking_duration_s: float = Field(0.0, ge=0)            # live-tracking hold; 0 = until stopped
+    out_dir: Path = Path("runs/scan")                        # protocol results (one folder per run)
 
     @field_validator("directions")
     @classmethod
