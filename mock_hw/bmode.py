@@ -83,6 +83,14 @@ class BModeFrame:
     spurious_boxes: list[tuple[int, int, int, int]] = field(default_factory=list)  # r0, c0, r1, c1
 
 
+def probe_for_noise(level, probe: ProbeParams | None = None) -> ProbeParams:
+    """The probe settings with a noise level's image artefacts (a name or a noise.NoiseLevel)."""
+    from spinemotion.mock_hw.noise import noise_level
+
+    rate = noise_level(level).spurious_echo_frame_fraction
+    return (probe or ProbeParams()).model_copy(update={"spurious_echo_frame_fraction": rate})
+
+
 def _plane_to(A: np.ndarray, b: np.ndarray, points_U: np.ndarray) -> np.ndarray:
     """(3, N) = A @ p + b for image points p = (x, y, 0), elementwise.
 
@@ -252,7 +260,7 @@ class BModeSimulator:
         empty = gel_out <= gel_in
         gel_in[empty], gel_out[empty] = np.inf, np.inf
         in_water = start[:, 0] >= ph.water_x_P
-        in_gel = gel_in <= 0.0
+        in_gel = gel_in <= 1e-4  # a face within 0.1 mm of the gelatin couples through its gel film
         air_from = np.full(len(lateral), np.inf)
         if beam[0] < 0:  # pointing up out of the water
             air_from = np.maximum((ph.water_x_P - start[:, 0]) / beam[0], 0.0)

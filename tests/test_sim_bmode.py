@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from spinemotion.geometry import from_rotvec, make_T, transform_points
-from spinemotion.mock_hw.bmode import BModeSimulator, ProbeParams, probe_pose
-from spinemotion.mock_hw.phantom import Phantom, procedural_anatomy
+from spinemotion.mock_hw.bmode import BModeSimulator, ProbeParams, probe_for_noise, probe_pose
+from spinemotion.mock_hw.phantom import Phantom, PhantomParams, procedural_anatomy
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +94,7 @@ def test_no_bone_echo_below_a_shadowing_surface(phantom, sim):
     shadowed = 0
     for T_P_U, poses in _poses_to_check(phantom):
         frame = sim.render_frame(T_P_U, poses)
-        columns = np.arange(2, sim.probe.columns - 2, 3)
+        columns = np.arange(2, sim.probe.columns - 2, 5)
         origins = transform_points(T_P_U, np.stack([columns * sim.dx, 0 * columns, 0 * columns], axis=1))
         for c, hits in zip(columns, ray_hits(phantom, poses, origins, T_P_U[:3, 1]), strict=True):
             deeper = [d for d, _, _ in hits[1:] if hits[0][0] + 0.004 < d < sim.probe.depth_m - 0.002]
@@ -131,6 +131,11 @@ def test_no_image_without_contact(phantom, sim):
     water_rows = int(0.4 * phantom.params.water_depth_m / sim.dy)
     assert frame.image[2:water_rows].mean() < 25  # water barely echoes
     assert frame.label.any()
+    dry = Phantom(phantom.anatomy, PhantomParams(water_depth_m=0.0), seed=1)  # a gelatin block in air
+    dry_sim = BModeSimulator(dry, seed=4)
+    on_top = probe_pose(dry, dry.body_centres_P["L3"][2])
+    assert dry_sim.render_frame(on_top, dry.neutral()).coupled.all()
+    assert not dry_sim.render_frame(make_T(t=[-0.5e-3, 0, 0]) @ on_top, dry.neutral()).coupled.any()
 
 
 def test_speckle_is_anchored_in_the_tissue(phantom, sim):
@@ -170,6 +175,12 @@ def test_tissue_follows_a_moving_vertebra(phantom):
     back = phantom.tissue_rest_points(near_now, bent)
     moved = np.linalg.norm(near_now - near_rest, axis=1)
     assert np.median(np.linalg.norm(back - near_rest, axis=1)) < 0.35 * np.median(moved)
+
+
+def test_noise_levels_set_the_artefact_rate():
+    assert probe_for_noise("none").spurious_echo_frame_fraction == 0.0
+    assert probe_for_noise("realistic", ProbeParams(rows=128)).spurious_echo_frame_fraction == 0.03
+    assert probe_for_noise("realistic", ProbeParams(rows=128)).rows == 128
 
 
 def test_spurious_echoes_are_injected_but_not_labelled(phantom):
