@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
-from spinemotion.geometry import inv, make_T, transform_points
+from spinemotion.geometry import inv, is_rigid, make_T, transform_points
 from spinemotion.mock_hw.phantom.phantom import Phantom
 
 
@@ -201,6 +201,11 @@ class BModeSimulator:
         return self.render(inv(self.phantom.T_R_P) @ T_R_U, poses)
 
     def render_frame(self, T_P_U: np.ndarray, poses: dict[str, np.ndarray]) -> BModeFrame:
+        if not is_rigid(T_P_U, tol=1e-5):
+            raise ValueError(
+                "T_P_U is not a rigid 4x4 transform (probe image frame U in the phantom frame P)"
+            )
+        self.phantom.check_poses(poses)
         p = self.probe
         H, W = p.rows, p.columns
         media = self._media(T_P_U, self.lateral)  # per-column ranges along depth

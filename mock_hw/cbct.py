@@ -163,6 +163,7 @@ def simulate(
     with_meshes: bool = True,
 ) -> CbctVolume:
     """Scans the phantom in the given vertebra poses (T_P_Lk); `T_O_P` defaults to the mock rig's."""
+    phantom.check_poses(poses)
     params = params or CbctParams()
     if spacing_m is not None:
         params = params.model_copy(update={"spacing_m": float(spacing_m)})

@@ -203,3 +203,13 @@ def test_frames_are_seeded_and_sized(phantom):
     assert np.array_equal(one[0], two[0]) and np.array_equal(one[1], two[1])
     R_frame = BModeSimulator(phantom, probe, seed=9).render_R(phantom.T_R_P @ T, phantom.neutral())
     assert np.array_equal(R_frame[1], one[1])
+
+
+def test_bad_poses_are_refused_with_a_clear_error(phantom, sim):
+    T = probe_pose(phantom, phantom.body_centres_P["L2"][2])
+    poses = dict(phantom.neutral())
+    del poses["L3"]
+    with pytest.raises(ValueError, match="L3"):
+        sim.render(T, poses)
+    with pytest.raises(ValueError, match="rigid"):
+        sim.render(T * 2.0, phantom.neutral())

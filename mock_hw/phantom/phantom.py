@@ -16,7 +16,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from spinemotion.errors import ConfigError
-from spinemotion.geometry import inv, make_T, transform_points
+from spinemotion.geometry import inv, is_rigid, make_T, transform_points
 from spinemotion.mock_hw.phantom import bending
 from spinemotion.mock_hw.phantom.anatomy import Anatomy
 
@@ -152,6 +152,15 @@ class Phantom:
         """Poses following the continuous bending profile (the phantom's own unless one is given)."""
         profile = profile or self.profile
         return self.pose_at(profile.direction, profile.fraction_at(t_s))
+
+    def check_poses(self, poses: dict[str, np.ndarray]) -> None:
+        """ValueError naming what is wrong when `poses` is not a rigid T_P_Lk for every level."""
+        missing = [lv for lv in self.levels if lv not in poses]
+        if missing:
+            raise ValueError(f"poses lack level(s) {missing}; this phantom has {list(self.levels)}")
+        bad = [lv for lv in self.levels if not is_rigid(poses[lv], tol=1e-5)]
+        if bad:
+            raise ValueError(f"poses of {bad} are not rigid 4x4 transforms T_P_Lk")
 
     def motions(self, poses: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """M_k = T_P_Lk @ inv(T_P_L0): each vertebra's rigid motion from neutral, in P."""
