@@ -91,6 +91,19 @@ def probe_for_noise(level, probe: ProbeParams | None = None) -> ProbeParams:
     return (probe or ProbeParams()).model_copy(update={"spurious_echo_frame_fraction": rate})
 
 
+class _GainAt:
+    """`gain[rows, cols]` of `_gain` evaluated at just those pixels."""
+
+    def __init__(self, sim: BModeSimulator, media: dict[str, np.ndarray]) -> None:
+        self.sim, self.media = sim, media
+
+    def __getitem__(self, index: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        rows, cols = (np.asarray(i) for i in index)
+        gel_in, gel_out = self.media["gel_in"][cols], self.media["gel_out"][cols]
+        path = np.clip(self.sim.depths[rows] - gel_in, 0.0, np.maximum(gel_out - gel_in, 0.0))
+        return np.exp(np.float32(-2.0 * self.sim.alpha) * path) * self.sim.tgc[rows, 0]
+
+
 def _plane_to(A: np.ndarray, b: np.ndarray, points_U: np.ndarray) -> np.ndarray:
     """(3, N) = A @ p + b for image points p = (x, y, 0), elementwise.
 
@@ -211,7 +224,7 @@ class BModeSimulator:
         media = self._media(T_P_U, self.lateral)  # per-column ranges along depth
         coupled = media["coupled"]
         hit_row, hit_depth, hit_level, cos_inc, roughness = self._bone(T_P_U, poses, coupled, media)
-        gain = self._gain(media)
+        gain = _GainAt(self, media)  # only the echo pixels need it at full resolution
         i_part, q_part = self._tissue(T_P_U, poses, hit_depth)
         echoes = self._specular_lines(hit_depth, hit_level, cos_inc, roughness, gain, coupled)
         self._surface_echo(echoes, media, gain)
