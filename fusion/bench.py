@@ -66,7 +66,7 @@ def bench_registration(
     rig = sim.make_rig(phantom, perturbation)
     model = neutral_model(phantom, rig, settings)
     poses_P = phantom.pose_at(direction, 1.0)
-    cloud = sweep_cloud(settings, phantom, poses_P, rig, perturbation, rng)
+    cloud, _ = sweep_cloud(settings, phantom, poses_P, rig, perturbation, rng, model)
     params = RegistrationParams()
     clock = time.perf_counter()
     result = register(model, cloud, direction, params, initial_offset=perturbation.T_coarse_offset)

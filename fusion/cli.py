@@ -85,6 +85,10 @@ NOISE = typer.Option("realistic", "--noise", help="none, realistic or harsh (DES
 PATH = typer.Option(
     "direct", "--path", help="direct (sampled surface) or e2e (B-mode, segmentation, compounding)"
 )
+SEGMENTER = typer.Option(
+    "unet", "--segmenter", help="e2e path: unet (falls back to classical without a model)"
+)
+FLOW = typer.Option("raft", "--flow", help="e2e motion: raft (falls back to dis without a model) or dis")
 MODEL_SOURCE = typer.Option(
     "mesh", "--model-source", help="mesh (the phantom's meshes) or cbct (simulated CBCT, extracted)"
 )
@@ -151,6 +155,7 @@ def register(groups) -> None:
         noise: str = NOISE,
         path: str = PATH,
         model_source: str = MODEL_SOURCE,
+        segmenter: str = SEGMENTER,
         figures: Path | None = typer.Option(None, "--figures", help="write a PNG per direction"),
         params_file: Path | None = typer.Option(None, "--params"),
         json_out: Path | None = JSON_OUT,
@@ -159,7 +164,9 @@ def register(groups) -> None:
         from spinemotion.benchio import emit
         from spinemotion.fusion.evaluation import paper_table, run_registration
 
-        settings = _settings(anatomy, seeds, max_bend_deg, directions, noise, path, model_source)
+        settings = _settings(
+            anatomy, seeds, max_bend_deg, directions, noise, path, model_source, segmenter=segmenter
+        )
         result = run_registration(settings, load_params(params_file))
         if figures is not None:
             from spinemotion.fusion.figures import registration_figures
@@ -179,6 +186,8 @@ def register(groups) -> None:
         noise: str = NOISE,
         path: str = PATH,
         model_source: str = MODEL_SOURCE,
+        segmenter: str = SEGMENTER,
+        flow: str = FLOW,
         fractions: str = typer.Option("0.3,0.6,0.85", "--fractions", help="intermediate bends"),
         params_file: Path | None = typer.Option(None, "--params"),
         json_out: Path | None = JSON_OUT,
@@ -195,6 +204,8 @@ def register(groups) -> None:
             noise,
             path,
             model_source,
+            segmenter=segmenter,
+            flow=flow,
             fractions=[float(f) for f in parse_list(fractions)],
         )
         result = run_motion(settings, load_params(params_file))

@@ -24,6 +24,7 @@ from spinemotion.errors import ConfigError
 from spinemotion.geometry import inv, transform_points
 
 from . import simulated as sim
+from .cloud import LabelledCloud
 from .kinematics import KinematicModel
 from .metrics import MeshDistance
 from .model_fit import fit_kinematic_model
@@ -57,9 +58,9 @@ class EvalSettings(BaseModel):
     directions: list[str] = Field(default_factory=lambda: list(BEND_DIRECTIONS))
     noise: str = "realistic"
     path: str = Field("direct", pattern="^(direct|e2e)$")
-    model_source: str = Field(
-        "mesh", pattern="^(cbct|mesh)$"
-    )  # the phantom's meshes, or from a simulated CBCT
+    segmenter: str = Field("unet", pattern="^(unet|classical)$")  # e2e path only
+    flow: str = Field("raft", pattern="^(raft|dis)$")  # e2e path only
+    model_source: str = Field("mesh", pattern="^(cbct|mesh)$")  # the phantom's meshes, or a simulated CBCT
     cbct_spacing_m: float = Field(1.0e-3, gt=0)
     fractions: list[float] = Field(default_factory=lambda: [0.3, 0.6, 0.85])  # motion: intermediate bends
     intermediate_fraction: float = Field(0.5, gt=0, lt=1)  # the paper's variant
@@ -206,13 +207,24 @@ def trial_rng(seed: int, direction: str, salt: int = 0) -> np.random.Generator:
     return np.random.default_rng([seed, BEND_DIRECTIONS.index(direction), salt])
 
 
-def sweep_cloud(settings: EvalSettings, phantom, poses_P, rig, perturbation, rng):
+def sweep_cloud(
+    settings: EvalSettings, phantom, poses_P, rig, perturbation, rng, model: SpineModel | None = None
+) -> tuple[LabelledCloud, dict]:
+    """The labelled sweep cloud in C: sampled surface (direct) or B-mode -> segmentation -> compounding."""
     if settings.path == "e2e":
-        raise ConfigError(
-            "--path e2e needs the perception layer's segmentation and compounding, "
-            "which is not available yet; use --path direct"
+        if model is None:
+            raise ConfigError("the end-to-end path labels vertebrae from the neutral model; pass it")
+        return sim.e2e_sweep_cloud(
+            phantom,
+            poses_P,
+            rig,
+            perturbation,
+            rng,
+            model.T_C_L0,
+            segmenter=settings.segmenter,
+            seed=phantom.seed,
         )
-    return sim.simulate_sweep(phantom, poses_P, rig, perturbation, rng)
+    return sim.simulate_sweep(phantom, poses_P, rig, perturbation, rng), {"path": "direct"}
 
 
 # --- registration experiment ---------------------------------------------------------------------------
@@ -229,11 +241,14 @@ def registration_trial(
     rig = sim.make_rig(phantom, perturbation)
     model = neutral_model(phantom, rig, settings)
     poses_P = phantom.pose_at(direction, 1.0)
-    cloud = sweep_cloud(settings, phantom, poses_P, rig, perturbation, rng)
+    cloud, sweep_report = sweep_cloud(settings, phantom, poses_P, rig, perturbation, rng, model)
     result = register(model, cloud, direction, params, initial_offset=perturbation.T_coarse_offset)
     errors = score(phantom, rig, poses_P, model, result.poses)
     trial = Trial(
-        seed, direction, errors, extra={"registration_s": result.timings_s["total"], "points": len(cloud)}
+        seed,
+        direction,
+        errors,
+        extra={"registration_s": result.timings_s["total"], "points": len(cloud), "sweep": sweep_report},
     )
     return (
         trial,
@@ -308,20 +323,37 @@ def simulate_tracking(
     rng: np.random.Generator,
 ) -> tuple[float, float]:
     """Bends the phantom from neutral to `fraction` while the probe holds; returns the final (s, variance)."""
-    truth_of = sim.TrueDisplacement(phantom, rig, T_R_F_hold, phantom.levels[0])
     frames = int(settings.bend_duration_s * settings.frame_rate_hz * 1.5)
-    drift = np.zeros(2)
+    measure = (
+        sim.LiveFrames(phantom, rig, T_R_F_hold, settings.segmenter, settings.flow, seed=phantom.seed)
+        if settings.path == "e2e"
+        else _SimulatedDisplacement(phantom, rig, T_R_F_hold, settings, rng)
+    )
     stamp0 = time.time_ns()
     estimate = None
     for k in range(frames + 1):
         t = k / settings.frame_rate_hz
-        f = fraction * min(t / settings.bend_duration_s, 1.0)
-        truth = truth_of(phantom.pose_at(direction, f))
-        drift += rng.normal(0.0, settings.flow_drift_m, 2)
-        measured = truth + drift + rng.normal(0.0, settings.flow_noise_m, 2)
-        estimate = tracker.update(stamp0 + int(t * 1e9), measured)
-    assert estimate is not None
+        stamp = stamp0 + int(t * 1e9)
+        measured = measure(
+            phantom.pose_at(direction, fraction * min(t / settings.bend_duration_s, 1.0)), stamp
+        )
+        if measured is not None:
+            estimate = tracker.update(stamp, measured)
+    if estimate is None:
+        raise ConfigError("tracking produced no displacement at all (no bone in the held probe's image?)")
     return estimate.s, estimate.variance
+
+
+class _SimulatedDisplacement:
+    """Direct path: the true in-plane motion plus white noise and a random-walk drift (integrated flow)."""
+
+    def __init__(self, phantom, rig, T_R_F_hold, settings: EvalSettings, rng: np.random.Generator) -> None:
+        self.truth = sim.TrueDisplacement(phantom, rig, T_R_F_hold, phantom.levels[0])
+        self.settings, self.rng, self.drift = settings, rng, np.zeros(2)
+
+    def __call__(self, poses_P: dict[str, np.ndarray], stamp_ns: int) -> np.ndarray:
+        self.drift += self.rng.normal(0.0, self.settings.flow_drift_m, 2)
+        return self.truth(poses_P) + self.drift + self.rng.normal(0.0, self.settings.flow_noise_m, 2)
 
 
 def motion_trials(
@@ -335,7 +367,7 @@ def motion_trials(
     phantom, rig, model, perturbation = world["phantom"], world["rig"], world["model"], world["perturbation"]
     rng = trial_rng(seed, direction, salt=1)
     mid_P = phantom.pose_at(direction, settings.intermediate_fraction)
-    mid_cloud = sweep_cloud(settings, phantom, mid_P, rig, perturbation, rng)
+    mid_cloud, _ = sweep_cloud(settings, phantom, mid_P, rig, perturbation, rng, model)
     mid = register(model, mid_cloud, direction, params, initial_offset=perturbation.T_coarse_offset)
     view = model.axes.anterior
     direct = result.kinematic_model

@@ -73,7 +73,7 @@ def registration_figures(settings, out_dir: str | Path, params=None) -> list[Pat
         summary = trial.summary()["overall"]
         name = Path(settings.anatomy).name if settings.anatomy != "procedural" else "procedural"
         title = (
-            f"{direction}: compounded ultrasound (green) over the registered CBCT model, {name}, seed {seed},"
+            f"{direction}: compounded ultrasound (green) over the registered model, {name}, seed {seed},"
             " "
             f"noise {settings.noise}\nerror to ground truth: median {summary['median_mm']:.2f} mm, "
             f"mean {summary['mean_mm']:.2f} mm"

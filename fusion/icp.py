@@ -55,10 +55,17 @@ class SurfaceTarget:
         self.normals = np.asarray(normals_L, dtype=float)
         self.tree = cKDTree(self.samples)
 
-    def match(self, points_C: np.ndarray, T_C_L: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Nearest samples of points, returned in C: (distances, sample points, normals)."""
+    def match(
+        self, points_C: np.ndarray, T_C_L: np.ndarray, bound: float = np.inf
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Nearest samples of points, returned in C: (distances, sample points, normals).
+
+        With a `bound`, points without a sample that near get distance inf (and a dummy sample):
+        the KD-tree prunes its search there, which is most of the cost for far-off points.
+        """
         q = points_C @ T_C_L[:3, :3] - T_C_L[:3, :3].T @ T_C_L[:3, 3]  # into Lk
-        dist, idx = self.tree.query(q)
+        dist, idx = self.tree.query(q, distance_upper_bound=bound)
+        idx = np.minimum(idx, len(self.samples) - 1)
         R, t = T_C_L[:3, :3], T_C_L[:3, 3]
         return dist, self.samples[idx] @ R.T + t, self.normals[idx] @ R.T
 
@@ -150,7 +157,7 @@ def constrained_icp(
         return T, report
     centre_start = T_start[:3, 3].copy()
     for iteration in range(1, params.max_iterations + 1):
-        dist, model_pts, normals = target.match(points_C, T)
+        dist, model_pts, normals = target.match(points_C, T, params.max_distance)
         near = dist < params.max_distance
         if near.sum() < params.min_points:
             report["skipped"] = "too few correspondences within max_distance"

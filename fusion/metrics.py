@@ -148,16 +148,21 @@ class SurfaceAgreement:
 
 
 def surface_agreement(
-    cloud: np.ndarray, samples: np.ndarray, normals: np.ndarray, view_dir: np.ndarray
+    cloud: np.ndarray,
+    samples: np.ndarray,
+    normals: np.ndarray,
+    view_dir: np.ndarray,
+    tree: cKDTree | None = None,
 ) -> SurfaceAgreement:
     """Chamfer distance and symmetric HD95 between a cloud and the visible part of a sampled mesh.
 
     Cloud -> mesh uses the samples (dense, so close to the surface distance); mesh -> cloud uses only
     the visible samples, so the unseen side of a vertebra does not count against a good fit.
+    `tree`, a KD-tree of `samples` built once, saves building it again.
     """
     if len(cloud) == 0:
         return SurfaceAgreement(np.inf, np.inf, np.inf, np.inf, 0, 0)
-    d_cloud, _ = cKDTree(samples).query(cloud)
+    d_cloud, _ = (tree if tree is not None else cKDTree(samples)).query(cloud)
     visible = visible_samples(samples, normals, view_dir, cloud)
     if visible.any():
         d_mesh, _ = cKDTree(cloud).query(samples[visible])

@@ -43,7 +43,7 @@ class FitParams(BaseModel):
     d_ref: float = Field(0.5e-3, gt=0)  # excess d_C + d_H95 / 2 that gives |sigma| ~ 0.76
     tol: float = Field(1e-4, gt=0)
     min_points: int = Field(30, ge=1)
-    max_points: int = Field(600, ge=10)  # per level in the update loop (speed)
+    max_points: int = Field(300, ge=10)  # per level in the update loop (speed)
 
 
 def pivot_for(R: np.ndarray, t: np.ndarray, centre: np.ndarray, min_angle: float = 1e-3) -> np.ndarray:
@@ -66,7 +66,8 @@ class _LevelCost:
         self.target, self.points = target, points
         samples_C = transform_points(T_reg, target.samples)
         normals_C = target.normals @ T_reg[:3, :3].T
-        self.visible_L = target.samples[visible_samples(samples_C, normals_C, view, points)]
+        visible = target.samples[visible_samples(samples_C, normals_C, view, points)]
+        self.visible_L = visible[:: max(1, len(visible) // 1000)]  # every k-th: ~1000 suffice for a mean
         self.cloud_tree = cKDTree(points)
 
     def __call__(self, T: np.ndarray) -> tuple[float, float]:

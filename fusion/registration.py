@@ -150,6 +150,18 @@ def visible_target(model: SpineModel, level: str, view: np.ndarray, spacing: flo
     return SurfaceTarget(samples[mask], normals[mask])
 
 
+def model_targets(
+    model: SpineModel, view: np.ndarray, spacing: float
+) -> tuple[dict[str, SurfaceTarget], dict[str, SurfaceTarget]]:
+    """(whole surface, visible part) targets per level, built once per model, view and spacing."""
+    key = ("targets", tuple(np.round(view, 6)), round(spacing, 6))
+    if key not in model.cache:
+        whole = {lv: SurfaceTarget(*model.surface_samples(lv, spacing)) for lv in model.levels}
+        seen = {lv: visible_target(model, lv, view, spacing) for lv in model.levels}
+        model.cache[key] = (whole, seen)
+    return model.cache[key]
+
+
 def split_by_level(cloud: LabelledCloud, levels: tuple[str, ...]) -> dict[str, np.ndarray]:
     return {level: cloud.of_level(i) for i, level in enumerate(levels, start=1)}
 
@@ -280,13 +292,15 @@ def relabel(
     assign_distance: float,
 ) -> tuple[LabelledCloud, int]:
     """Moves points to the vertebra they clearly lie on; returns the cloud and how many changed."""
-    dist = np.stack([targets[lv].match(cloud.points, poses[lv])[0] for lv in levels], axis=1)
+    bound = 3.0 * max(margin, assign_distance)
+    dist = np.stack([targets[lv].match(cloud.points, poses[lv], bound)[0] for lv in levels], axis=1)
     nearest = np.argmin(dist, axis=1)
     best = dist[np.arange(len(dist)), nearest]
     labels = cloud.labels.copy()
     labelled = labels != UNLABELLED
     own = np.where(labelled, dist[np.arange(len(dist)), np.clip(labels - 1, 0, len(levels) - 1)], np.inf)
-    move = labelled & (labels <= len(levels)) & (own - best > margin)
+    with np.errstate(invalid="ignore"):  # inf - inf: far from every vertebra, stays
+        move = labelled & (labels <= len(levels)) & (own - best > margin)
     assign = ~labelled & (best < assign_distance)
     labels[move | assign] = nearest[move | assign] + 1
     return LabelledCloud(cloud.points, labels), int(move.sum() + assign.sum())
@@ -308,8 +322,7 @@ def register(
     timings: dict[str, float] = {}
     clock = time.perf_counter()
     cloud = cloud.voxel_downsample(params.voxel)
-    targets = {lv: SurfaceTarget(*model.surface_samples(lv, params.sample_spacing)) for lv in model.levels}
-    seen = {lv: visible_target(model, lv, view, params.sample_spacing) for lv in model.levels}
+    targets, seen = model_targets(model, view, params.sample_spacing)
     timings["prepare"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
@@ -344,8 +357,11 @@ def register(
     clock = time.perf_counter()
     quality = {}
     for lv in model.levels:
-        samples, normals = model.samples_C(lv, poses[lv], params.sample_spacing)
-        quality[lv] = surface_agreement(by_level[lv], samples, normals, view)
+        T = poses[lv]
+        cloud_L = (by_level[lv] - T[:3, 3]) @ T[:3, :3]  # everything in Lk: cached tree
+        quality[lv] = surface_agreement(
+            cloud_L, targets[lv].samples, targets[lv].normals, T[:3, :3].T @ view, tree=targets[lv].tree
+        )
     timings["quality"] = time.perf_counter() - clock
     timings["total"] = sum(timings.values())
     reports = {

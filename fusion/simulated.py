@@ -271,3 +271,108 @@ class TrueDisplacement:
     def __call__(self, poses_P: dict[str, np.ndarray]) -> np.ndarray:
         moved = transform_points(self.T_U_P @ poses_P[self.level] @ self.T_L0_P, self.points_P)
         return np.median(moved[:, :2] - self.q0, axis=0)
+
+
+def e2e_sweep_cloud(
+    phantom,
+    poses_P: dict[str, np.ndarray],
+    rig: Rig,
+    perturbation,
+    rng: np.random.Generator,
+    model_poses_C: dict[str, np.ndarray],
+    segmenter: str = "unet",
+    frame_spacing: float = 1.0e-3,
+    seed: int = 0,
+) -> tuple[LabelledCloud, dict]:
+    """The sweep end to end: B-mode frames from the probe's true poses (mock_hw.bmode), bone
+    segmentation and vertebra labelling (perception), compounding through the believed chain.
+
+    The labeller gets only the neutral CBCT model's poses, as on the rig. A U-Net without its model
+    file falls back to the classical segmenter, and the report says which one ran.
+    """
+    from spinemotion.config import PerceptionConfig
+    from spinemotion.mock_hw.bmode import BModeSimulator, ProbeParams
+    from spinemotion.mock_hw.noise import jitter_pose
+    from spinemotion.perception.compounding import compound
+    from spinemotion.perception.segmentation import VertebraLabeller, get_segmenter
+
+    probe = ProbeParams(spurious_echo_frame_fraction=perturbation.spurious_echo_frame_fraction)
+    simulator = BModeSimulator(phantom, probe, seed=seed)
+    try:
+        seg = get_segmenter(PerceptionConfig(), segmenter)
+    except Exception as err:  # a missing or unloadable model file: the classical method has none
+        seg, segmenter = (
+            get_segmenter(PerceptionConfig(), "classical"),
+            f"classical (unet unavailable: {err})",
+        )
+    labeller = VertebraLabeller.from_poses(model_poses_C)
+    start, sweep_dir, length = sweep_path(phantom, poses_P)
+    sigma = float(np.hypot(perturbation.robot_sigma_m, perturbation.tracker_sigma_m))
+    lag = perturbation.latency_s * ProbeGeometry().sweep_speed
+    masks, poses = [], []
+    for k in range(int(length / frame_spacing) + 1):  # bounded by the sweep length
+        T_P_U = frame_pose_P(start + k * frame_spacing * sweep_dir, sweep_dir, probe.width_m)
+        image, _ = simulator.render(T_P_U, poses_P)
+        T_R_F = jitter_pose(rig.T_R_P @ T_P_U @ inv(T_F_U_NOMINAL), sigma, rng)
+        T_R_F[:3, 3] += lag * (rig.T_R_P[:3, :3] @ sweep_dir)
+        T_C_U = rig.T_C_U_believed(T_R_F)
+        mask = seg.segment(image, probe.spacing_m).mask
+        masks.append(labeller.label_mask(mask, T_C_U, probe.spacing_m))
+        poses.append(T_C_U)
+    cloud = compound(None, np.stack(masks), np.stack(poses), probe.spacing_m)
+    if perturbation.outlier_point_fraction > 0:
+        from spinemotion.mock_hw.noise import inject_outlier_points
+
+        points, _ = inject_outlier_points(
+            cloud.points_m, perturbation.outlier_point_fraction, perturbation.outlier_spread_m, rng
+        )
+    else:
+        points = cloud.points_m
+    return LabelledCloud(points, cloud.labels), {"segmenter": segmenter, "frames": len(masks)}
+
+
+class LiveFrames:
+    """End-to-end live tracking: B-mode frames of the held probe, segmentation, flow, integration.
+
+    Each call renders the frame for the phantom's current poses and returns perception's integrated
+    displacement of the bone in view (None for the first frame or an invalid step). RAFT without its
+    model file falls back to OpenCV's DIS flow, and `methods` says what ran.
+    """
+
+    def __init__(
+        self,
+        phantom,
+        rig: Rig,
+        T_R_F_hold: np.ndarray,
+        segmenter: str = "unet",
+        flow: str = "raft",
+        seed: int = 0,
+    ) -> None:
+        from spinemotion.config import PerceptionConfig
+        from spinemotion.mock_hw.bmode import BModeSimulator, ProbeParams
+        from spinemotion.perception.flow import DisplacementTracker, get_flow
+        from spinemotion.perception.segmentation import get_segmenter
+
+        self.probe = ProbeParams()
+        self.simulator = BModeSimulator(phantom, self.probe, seed=seed + 1)
+        self.T_P_U = inv(rig.T_R_P) @ T_R_F_hold @ T_F_U_NOMINAL
+        self.methods = {}
+        try:
+            self.segmenter = get_segmenter(PerceptionConfig(), segmenter)
+            self.methods["segmenter"] = segmenter
+        except Exception as err:  # a missing or unloadable model file
+            self.segmenter = get_segmenter(PerceptionConfig(), "classical")
+            self.methods["segmenter"] = f"classical (unet unavailable: {err})"
+        try:
+            estimator = get_flow(PerceptionConfig(), flow)
+            self.methods["flow"] = flow
+        except Exception as err:  # a missing or unloadable model file
+            estimator = get_flow(PerceptionConfig(), "dis")
+            self.methods["flow"] = f"dis (raft unavailable: {err})"
+        self.tracker = DisplacementTracker(estimator, self.probe.spacing_m)
+
+    def __call__(self, poses_P: dict[str, np.ndarray], stamp_ns: int) -> np.ndarray | None:
+        image, _ = self.simulator.render(self.T_P_U, poses_P)
+        mask = self.segmenter.segment(image, self.probe.spacing_m).mask
+        step = self.tracker.update(image, mask, stamp_ns)
+        return None if step is None or not step.valid else step.total_m

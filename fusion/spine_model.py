@@ -102,6 +102,7 @@ class SpineModel:
     axes: SpineAxes
     source: str = ""
     _samples: dict[tuple[str, float], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
+    cache: dict = field(default_factory=dict, repr=False)  # derived data (KD-trees) of users, per key
 
     def __post_init__(self) -> None:
         if len(self.levels) < 3:
