@@ -29,19 +29,11 @@ R_P_C = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
 
 def mock_T_O_R() -> np.ndarray:
-    """The mock rig's true tracker pose: a camera on the gantry, up and to the side, ~1.5 m away.
+    """The mock rig's true tracker pose T_O_R, the same one the tracker emulator reports from
+    (`mock_hw.device_world.RigTruth`): one rig, one truth."""
+    from spinemotion.mock_hw.device_world import RigTruth
 
-    NDI convention: the camera looks along its -z axis. Returned as T_O_R (robot base in tracker).
-    """
-    camera_R = np.array([1.5, 0.6, 1.2])
-    target_R = np.array([0.6, 0.0, 0.15])
-    back = camera_R - target_R  # +z_O points from the scene to the camera
-    z = back / np.linalg.norm(back)
-    x = np.cross([0.0, 0.0, 1.0], z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T_R_O = make_T(np.stack([x, y, z], axis=1), camera_R)
-    return inv(T_R_O)
+    return RigTruth().T_O_R
 
 
 class CbctParams(BaseModel):
