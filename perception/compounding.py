@@ -99,16 +99,26 @@ def compound(
     spacing_m: tuple[float, float],
     outlier_neighbours: int = 8,
     outlier_std: float | None = 2.5,
+    surface_only: bool = True,
 ) -> LabelledCloud:
-    """Labelled point cloud in C of every labelled pixel of every frame.
+    """Labelled point cloud in C of the segmented bone of every frame.
 
     `masks` are label images (0 background, k vertebra, 255 unassigned; any non-zero pixel is bone),
-    `poses` the T_C_U of each frame. `frames` (the B-mode images) are accepted for symmetry with the
-    volume and not needed here. Statistical outlier removal runs when `outlier_std` is set.
+    `poses` the T_C_U of each frame. With `surface_only`, each scan line (column) contributes its
+    first bone pixel only: ultrasound sees the first bone surface along a beam, and a segmented band
+    is a few pixels thick, so its deeper pixels would sit inside the bone. `frames` (the B-mode
+    images) are accepted for symmetry with the volume and not needed here. Statistical outlier
+    removal runs when `outlier_std` is set.
     """
     masks, poses = np.asarray(masks), np.asarray(poses, dtype=float)
     _check(masks, poses)
-    f_idx, rows, cols = np.nonzero(masks)
+    if surface_only:
+        bone = masks > 0
+        first = np.argmax(bone, axis=1)                           # (frames, columns)
+        f_idx, cols = np.nonzero(bone.any(axis=1))
+        rows = first[f_idx, cols]
+    else:
+        f_idx, rows, cols = np.nonzero(masks)
     points_U = np.stack([cols * spacing_m[0], rows * spacing_m[1], np.zeros(len(rows))], axis=1)
     R, t = poses[f_idx, :3, :3], poses[f_idx, :3, 3]
     points_C = np.einsum("nij,nj->ni", R, points_U) + t

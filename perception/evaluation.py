@@ -19,7 +19,7 @@ from spinemotion.perception import simdata
 from spinemotion.perception.compounding import CalibrationChain, compound, frame_poses
 from spinemotion.perception.flow import DisplacementTracker, get_flow
 from spinemotion.perception.metrics import dice, end_point_error, surface_distances_m
-from spinemotion.perception.segmentation import get_segmenter
+from spinemotion.perception.segmentation import VertebraLabeller, get_segmenter
 
 TEST_DATA_SEED = 2000
 
@@ -46,7 +46,10 @@ def eval_segmentation(
     """Dice and bone-surface distance per method over held-out anatomies."""
     config = config or PerceptionConfig()
     segmenters = {m: get_segmenter(config, m) for m in methods}
-    scores = {m: {"dice": [], "pred_to_true": [], "assd": [], "per_anatomy": {}} for m in methods}
+    scores = {
+        m: {"dice": [], "pred_to_true": [], "assd": [], "per_anatomy": {}, "false_positive_frames": 0}
+        for m in methods
+    }
     frames = 0
     for anatomy, seed in simdata.held_out_anatomies():
         name = "lumbar-L1-L5" if anatomy != "procedural" else f"procedural-{seed}"
@@ -58,6 +61,9 @@ def eval_segmentation(
             frames += 1
             for m, seg in segmenters.items():
                 mask = seg.segment(image, spacing).mask
+                if not truth.any():  # no bone in view: any detection is a false positive frame
+                    scores[m]["false_positive_frames"] += int(mask.sum() > 20)
+                    continue
                 d = surface_distances_m(mask, truth, spacing)
                 scores[m]["dice"].append(dice(mask, truth))
                 scores[m]["pred_to_true"].append(d["mean_pred_to_true_m"])
@@ -170,6 +176,12 @@ def eval_compounding(
         "levels": {},
     }
     T_P_C = inv(truth.T_C_P)
+    # the CBCT model as fusion would hand it over before registration: neutral poses with meshes
+    neutral = phantom.neutral()
+    labeller = VertebraLabeller.from_poses(
+        {lv: truth.T_C_P @ neutral[lv] for lv in phantom.levels},
+        {lv: np.asarray(phantom.anatomy.meshes[lv].vertices) for lv in phantom.levels},
+    )
     for level in noise_levels:
         rng = np.random.default_rng([TEST_DATA_SEED, seed, len(level)])
         poses_C, _ = believed_poses(truth, level, rng)
@@ -178,12 +190,18 @@ def eval_compounding(
         dt = time.perf_counter() - t0
         from spinemotion.geometry import transform_points
 
-        dist = np.abs(phantom.signed_distance(transform_points(T_P_C, cloud.points_m), poses))
+        dist, true_level = phantom.signed_distance(
+            transform_points(T_P_C, cloud.points_m), poses, return_level=True
+        )
+        dist = np.abs(dist)
+        on_bone = dist < 2e-3
+        labels = labeller.label_points(cloud.points_m)
         out["levels"][level] = {
             "points": len(cloud),
             **_summary(list(dist)),
             "compound_points_per_s": round(len(cloud) / dt),
             "compound_frames_per_s": round(frames / dt, 1),
+            "label_accuracy": round(float(np.mean(labels[on_bone] == true_level[on_bone])), 4),
         }
     return out
 

@@ -119,3 +119,13 @@ def test_volume_too_large_is_refused_with_the_size():
     poses = np.stack([np.eye(4), make_T(t=[10.0, 10.0, 10.0])])
     with pytest.raises(CompoundingError, match="voxels"):
         compound_volume(np.zeros((2, 4, 4), np.uint8), poses, (1e-3, 1e-3), voxel_m=1e-4)
+
+
+def test_a_thick_band_gives_one_surface_point_per_scan_line():
+    masks = np.zeros((2, 30, 20), np.uint8)
+    masks[:, 10:14, 3:17] = 1      # a 4-row band: the top row is the bone surface the beam met
+    poses = np.tile(np.eye(4), (2, 1, 1))
+    surface = compound(None, masks, poses, (1e-3, 1e-3), outlier_std=None)
+    assert len(surface) == 2 * 14 and np.allclose(surface.points_m[:, 1], 10e-3)
+    every = compound(None, masks, poses, (1e-3, 1e-3), outlier_std=None, surface_only=False)
+    assert len(every) == 2 * 14 * 4

@@ -27,7 +27,7 @@ class ClassicalParams:
     shadow_depth_m: float = 10e-3  # how far below the echo the shadow is averaged
     min_depth_m: float = 2e-3  # ignore the skin/near-field ring-down
     threshold: float = 0.15  # on the normalised probability
-    min_width_m: float = 1.5e-3  # narrower bone runs are dropped
+    min_width_m: float = 3.0e-3  # narrower bone runs are dropped (tuned on the val split)
     thickness_m: float = 0.5e-3  # the mask is drawn this thick around the detected surface
 
 

@@ -40,7 +40,8 @@ class UNetSegmenter:
         x = image.astype(np.float32)[None, None] / 255.0
         x, pads = pad_to_multiple(x, MULTIPLE)
         logits = self.session.run([self._output], {self._input: x})[0]
-        return crop(1.0 / (1.0 + np.exp(-logits[0, 0])), pads).astype(np.float32)
+        logits = np.clip(logits[0, 0], -30.0, 30.0)  # float32 exp overflows beyond ~88
+        return crop(1.0 / (1.0 + np.exp(-logits)), pads).astype(np.float32)
 
     def segment(self, image: np.ndarray, spacing_m: tuple[float, float] = (0.0, 0.0)) -> BoneSegmentation:
         """Spacing is unused: the network was trained at the rig's spacing (see the model card)."""

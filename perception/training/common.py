@@ -63,3 +63,26 @@ def export_onnx(
 def write_json(path: Path, data: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=2))
+
+
+def load_init(model: torch.nn.Module, path: Path, prefix: str = "") -> int:
+    """Starts from earlier weights: a torch state dict (.pt), or the initializers of an exported
+    ONNX file (the TorchScript exporter keeps parameter names, with `prefix` for wrapped models).
+    Returns how many tensors were loaded; shapes must match."""
+    path = Path(path)
+    if path.suffix == ".pt":
+        state = torch.load(path, map_location="cpu")
+    else:
+        import onnx
+        from onnx import numpy_helper
+
+        graph = onnx.load(str(path)).graph
+        state = {
+            i.name[len(prefix) :]: torch.from_numpy(numpy_helper.to_array(i).copy())
+            for i in graph.initializer
+            if i.name.startswith(prefix)
+        }
+    own = model.state_dict()
+    matched = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    model.load_state_dict(matched, strict=False)
+    return len(matched)

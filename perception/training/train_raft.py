@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import torch
 
-from spinemotion.perception.training.common import Budget, export_onnx, setup, write_json
+from spinemotion.perception.training.common import Budget, export_onnx, load_init, setup, write_json
 from spinemotion.perception.training.nets import RAFTExport, RAFTSmall
 
 MODEL_DIR = Path(__file__).resolve().parents[1] / "models" / "raft"
@@ -119,12 +119,15 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--init", type=Path, default=None, help="start from these weights (.pt or .onnx)")
     args = parser.parse_args()
     setup(args.seed, args.threads)
     train = dict(np.load(args.data / "flow-train.npz"))
     val = dict(np.load(args.data / "flow-val.npz"))
     weights = bone_weight(train["labels0"])
     model = RAFTSmall(iters=args.iters)
+    if args.init is not None:
+        print({"init": str(args.init), "tensors": load_init(model, args.init, prefix="net.")}, flush=True)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-5)
     budget = Budget(args.minutes, args.max_steps)
     rng = np.random.default_rng(args.seed)
@@ -163,6 +166,8 @@ def main() -> None:
             if metrics["epe_bone"] < best:
                 best, best_state = metrics["epe_bone"], {k: v.clone() for k, v in model.state_dict().items()}
     model.load_state_dict(best_state)
+    checkpoint = args.data / f"{args.out.name}-best.pt"  # beside the data, not committed
+    torch.save(best_state, checkpoint)
     zeros = torch.zeros(1, 1, 256, 256)
     path = export_onnx(
         RAFTExport(model), (zeros, zeros), args.out / "raft_small_us.onnx", ["image1", "image2"], "flow"

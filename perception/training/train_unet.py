@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 
-from spinemotion.perception.training.common import Budget, export_onnx, setup, write_json
+from spinemotion.perception.training.common import Budget, export_onnx, load_init, setup, write_json
 from spinemotion.perception.training.nets import UNet
 
 MODEL_DIR = Path(__file__).resolve().parents[1] / "models" / "unet"
@@ -74,11 +74,14 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=3e-3)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--init", type=Path, default=None, help="start from these weights (.pt or .onnx)")
     args = parser.parse_args()
     setup(args.seed, args.threads)
     train, val = np.load(args.data / "seg-train.npz"), np.load(args.data / "seg-val.npz")
     tr_x, tr_y, va_x, va_y = train["images"], train["labels"], val["images"], val["labels"]
     model = UNet(args.base, args.levels)
+    if args.init is not None:
+        print({"init": str(args.init), "tensors": load_init(model, args.init, prefix="")}, flush=True)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
     budget = Budget(args.minutes, args.max_steps)
     rng = np.random.default_rng(args.seed)
@@ -113,6 +116,8 @@ def main() -> None:
             if dice > best:
                 best, best_state = dice, {k: v.clone() for k, v in model.state_dict().items()}
     model.load_state_dict(best_state)
+    checkpoint = args.data / f"{args.out.name}-best.pt"  # beside the data, not committed
+    torch.save(best_state, checkpoint)
     path = export_onnx(
         model, (torch.zeros(1, 1, 256, 256),), args.out / "unet_bone.onnx", ["image"], "logits"
     )
