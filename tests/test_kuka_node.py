@@ -56,7 +56,8 @@ def robot_rig(rig_config: RigConfig) -> Iterator[tuple[Bus, list[RobotState], li
     rig_config.robot = rig_config.robot.model_copy(update={
         "fri_port": free_port(), "sunrise_port": free_port(), "send_period_s": 0.005, "state_decimation": 2})
     rig_config.safety = rig_config.safety.model_copy(update={"max_joint_step": 0.01})
-    rig_config.nodes = [NodeSpec(name="mock_kuka", args={"plane_z": 0.30}), NodeSpec(name="robot")]
+    mock_args = {"plane_z": 0.30, "quality_time_constant_s": 1.0}  # tolerant of a stalled shared VM
+    rig_config.nodes = [NodeSpec(name="mock_kuka", args=mock_args), NodeSpec(name="robot")]
     states: list[RobotState] = []
     probes: list[SimProbeState] = []
     with Bus.from_config(rig_config, "test") as bus:

@@ -4,9 +4,10 @@ What it does, as the real controller does it:
 - once a robot application opens an FRI session it sends a monitoring message every send period to
   the client's UDP port, and expects one command back per `receiveMultiplier` messages before the
   next one is due; the command's reflectedSequenceCounter must echo the monitoring counter;
-- connection quality follows the share of in-time answers (an exponential average over
-  `quality_time_constant_s`): EXCELLENT < 2 % missed, GOOD < 15 %, FAIR < 40 %, else POOR, so a
-  few per cent of lost packets keep commanding alive while some 30 ms without answers end it;
+- connection quality follows the share of missed or late answers over the last
+  `quality_time_constant_s` (0.2 s): EXCELLENT < 2 %, GOOD < 15 %, FAIR < 40 %, else POOR (and POOR
+  until 20 answers came), so a few per cent of lost packets keep commanding alive while some 30 ms
+  without answers end it;
 - session states: MONITORING_WAIT until quality is GOOD, then MONITORING_READY; an overlay motion
   (Sunrise `fri_start`) enters COMMANDING_WAIT, where the client must mirror the IPO position for
   `commanding_wait_cycles` answers, then COMMANDING_ACTIVE; quality below GOOD, a safety stop or a
@@ -57,6 +58,7 @@ SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux value; SCM_TIMES
 _TIMESPEC = struct.Struct("qq")
 HOME_Q = np.radians([0.0, 30.0, 0.0, -60.0, 0.0, 90.0, 0.0])  # probe pointing down, in front of the base
 RING = 1 << 12
+QUALITY_MIN_ANSWERS = 20
 
 
 def quality_of(miss_rate: float) -> Quality:
@@ -156,7 +158,9 @@ class FriControllerEmulator:
         self.receive_multiplier = 1
         self.command_mode = ClientCommandMode.NO
         self.quality = Quality.POOR
-        self._miss_rate = 1.0
+        self._window = np.zeros(1, dtype=np.int8)   # sized when the session opens
+        self._window_count = 0
+        self._window_misses = 0
         self._sequence = 0
         self._send_ns = np.zeros(RING, dtype=np.int64)
         self._answered = np.zeros(RING, dtype=np.int8)  # per slot: 0 not yet, 1 in time, 2 late
@@ -199,6 +203,9 @@ class FriControllerEmulator:
             self.client_addr = (client[0], int(client[1]))
             self.send_period_ms = int(send_period_ms)
             self.receive_multiplier = int(receive_multiplier)
+            answers_per_s = 1.0 / (self.send_period_ms * 1e-3 * self.receive_multiplier)
+            size = max(QUALITY_MIN_ANSWERS, round(self.quality_tau_s * answers_per_s))
+            self._window = np.zeros(size, dtype=np.int8)
             self.last_error = ""
             self._set_state(SessionState.MONITORING_WAIT)
 
@@ -614,12 +621,22 @@ class FriControllerEmulator:
         answer = int(self._answered[seq % RING])
         if answer == 0:
             self.stats.missing += 1
-        miss = 0.0 if answer == 1 else 1.0
-        alpha = min(1.0, self.send_period_ms * 1e-3 * self.receive_multiplier / self.quality_tau_s)
-        self._miss_rate += alpha * (miss - self._miss_rate)
+        miss = 0 if answer == 1 else 1
+        slot = self._window_count % self._window.size
+        if self._window_count >= self._window.size:
+            self._window_misses -= int(self._window[slot])  # the oldest answer leaves the window
+        self._window_misses += miss
+        self._window[slot] = miss
+        self._window_count += 1
+
+    def miss_rate(self) -> float:
+        """Share of missed or late answers over the last `quality_time_constant_s`."""
+        n = min(self._window_count, self._window.size)
+        return self._window_misses / n if n else 1.0
 
     def _update_session(self) -> None:
-        quality = quality_of(self._miss_rate)
+        # a fresh session is POOR until a few answers have come in time
+        quality = quality_of(self.miss_rate()) if self._window_count >= QUALITY_MIN_ANSWERS else Quality.POOR
         if quality != self.quality:
             self.quality = quality
             self.changed.notify_all()

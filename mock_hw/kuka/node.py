@@ -4,8 +4,8 @@ It serves FRI (from an ephemeral loopback port towards `robot.client_host:fri_po
 application opens a session) and the Sunrise channel on `robot.controller_host:sunrise_port`, and
 shares the true probe state on `sim/probe` (250 Hz). The gelatin contact is the phantom's surface,
 built in the background (the phantom takes seconds to make); node args may instead give a flat
-`plane_z` (m in R). Node args also set contact stiffness/damping, torque noise and FRI faults
-(`faults: {monitor_loss: 0.02, ...}`).
+`plane_z` (m in R). Node args also set contact stiffness/damping, torque noise, the controller's
+quality averaging (`quality_time_constant_s`) and FRI faults (`faults: {monitor_loss: 0.02, ...}`).
 """
 
 from __future__ import annotations
@@ -93,8 +93,9 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
         apply_realtime(rc.realtime_priority - 1)
     with NodeRuntime(config, name) as runtime:
         world = BusWorld(runtime.bus)
-        emulator = FriControllerEmulator(arm, model, host=rc.controller_host, world=world, faults=faults,
-                                         seed=config.phantom.seed)
+        emulator = FriControllerEmulator(
+            arm, model, host=rc.controller_host, world=world, faults=faults, seed=config.phantom.seed,
+            quality_time_constant_s=float(args.get("quality_time_constant_s", 0.2)))
         server = SunriseServer(emulator, rc.controller_host, rc.sunrise_port).start()
         if "plane_z" not in args:
             threading.Thread(target=_attach_phantom_surface, args=(config, emulator, stiffness, damping),

@@ -32,6 +32,7 @@ class EmulatorOptions:
     realtime_priority: int = 0
     cpus: list[int] = field(default_factory=list)
     record_commands: bool = False
+    quality_time_constant_s: float = 0.2     # the controller's averaging of missed answers
 
 
 def _build(options: EmulatorOptions) -> Any:
@@ -48,7 +49,8 @@ def _build(options: EmulatorOptions) -> Any:
     params = ArmParams(torque_noise_nm=options.torque_noise_nm)
     q0 = np.array(options.q0) if options.q0 is not None else HOME_Q
     arm = ImpedanceArm(model, q0, params, contact, seed=options.seed)
-    emulator = FriControllerEmulator(arm, model, seed=options.seed, tick_s=options.tick_s)
+    emulator = FriControllerEmulator(arm, model, seed=options.seed, tick_s=options.tick_s,
+                                     quality_time_constant_s=options.quality_time_constant_s)
     emulator.stats.record_commands = options.record_commands
     return emulator
 
