@@ -14,6 +14,7 @@ plane) and scores it: force error against the true force, lateral path deviation
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 import threading
 import time
@@ -277,7 +278,7 @@ def score_sweep(rig: SweepRig, p0: np.ndarray, p1: np.ndarray, target_n: float) 
     t_log = log["t_s"] + rig.stages.sweep.log.t0
     t0 = t_log[in_sweep][0]
     axis = R_R_PROBE_DOWN[:, 2]
-    p_meas = np.stack([log["meas_x"], log["meas_y"], log["meas_z"]], axis=1)
+    p_meas = rig.stages.sweep.log.measured_positions(rig.model)
     true_force = true_axial_force(rig, t_log, p_meas, axis)
     lateral, normal, _ = line_deviation(p_meas[in_sweep], p0, p1, axis)
     error = true_force[in_sweep] - target_n
@@ -314,72 +315,101 @@ def phantom_line(anatomy: str, seed: int, margin_m: float = 0.015) -> tuple[np.n
 
 
 def sweep_bench(anatomy: str = "procedural", seed: int = 0, speed_m_s: float = 0.01,
-                force_n: float = 5.0, stiffness: float = 2000.0, plot: Path | None = None) -> dict:
-    """One force-controlled sweep L1 -> L5 over the phantom's gelatin top on the emulator, scored."""
+                force_n: float = 5.0, stiffness: float = 2000.0, plot: Path | None = None,
+                friction: float = 0.2, period_s: float = 0.001) -> dict:
+    """One force-controlled sweep L1 -> L5 over the phantom's gelatin top on the emulator, scored.
+
+    The phantom's gelatin top is flat (mock_hw.phantom: no crown by default), so the emulator's
+    contact is that plane at the phantom's surface height, with the given stiffness and friction.
+    A sweep that does not complete (e.g. the FRI overlay aborted on a stall of the machine) is
+    reported with `ok: false` and its reason, and scored over what it did.
+    """
     p0, p1, z = phantom_line(anatomy, seed)
     started = time.monotonic()
-    with SweepRig(plane_z=z, stiffness=stiffness) as rig:
-        if not rig.client.active:
-            raise DeviceTimeoutError(f"FRI commanding did not start: {rig.errors}")
+    with SweepRig(plane_z=z, stiffness=stiffness, period_s=period_s) as rig:
+        rig.emulator.set_contact(friction=friction)
         ticket = rig.start_sweep(probe_down(p0), probe_down(p1), speed_m_s, force_n)
         if not ticket.wait(120.0):
             raise DeviceTimeoutError(f"sweep did not finish in 120 s (phase {ticket.phase.name})")
         time.sleep(0.1)
-        stats = rig.client.stats
-        score, series = score_sweep(rig, p0, p1, force_n)
-        if plot is not None:
+        stats = rig.client.stats.counters()
+        scored = rig.stages.sweep.log.arrays()["phase"] == Phase.SWEEP
+        score, series = score_sweep(rig, p0, p1, force_n) if scored.any() else (None, None)
+        if plot is not None and series is not None:
+            series["title"] = (f"Sweep L1 to L5 over the {anatomy} phantom on the KUKA emulator: "
+                               f"{speed_m_s * 1e3:.0f} mm/s, {force_n:.0f} N, gelatin {stiffness:.0f} N/m, "
+                               f"friction {friction:.1f}, FRI {period_s * 1e3:.0f} ms")
             plot_sweep(series, force_n, plot)
-    return {
-        "bench": "sweep",
-        "ok": bool(ticket.ok), "reason": ticket.reason,
-        "force_rms_n": round(score.force_rms_n, 4),
-        "force_max_err_n": round(score.force_max_err_n, 4),
-        "force_rms_estimate_n": round(score.force_rms_estimate_n, 4),
-        "path_dev_max_mm": round(score.path_dev_max_m * 1e3, 4),
-        "path_dev_rms_mm": round(score.path_dev_rms_m * 1e3, 4),
-        "normal_offset_mean_mm": round(score.normal_offset_mean_m * 1e3, 3),
-        "normal_offset_std_mm": round(score.normal_offset_std_m * 1e3, 3),
-        "sweep_duration_s": round(score.duration_s, 3),
+    result: dict = {"bench": "sweep", "ok": bool(ticket.ok), "reason": ticket.reason,
+                    "completed_fraction": round(ticket.progress, 4)}
+    if score is not None:
+        result.update({
+            "force_rms_n": round(score.force_rms_n, 4),
+            "force_max_err_n": round(score.force_max_err_n, 4),
+            "force_rms_estimate_n": round(score.force_rms_estimate_n, 4),
+            "path_dev_max_mm": round(score.path_dev_max_m * 1e3, 4),
+            "path_dev_rms_mm": round(score.path_dev_rms_m * 1e3, 4),
+            "normal_offset_mean_mm": round(score.normal_offset_mean_m * 1e3, 3),
+            "normal_offset_std_mm": round(score.normal_offset_std_m * 1e3, 3),
+            "sweep_duration_s": round(score.duration_s, 3),
+            "truth_samples": score.samples, "truth_check_max_n": round(score.truth_check_max_n, 4),
+        })
+    result.update({
         "sweep_length_mm": round(float(np.linalg.norm(p1 - p0)) * 1e3, 1),
         "speed_mm_s": speed_m_s * 1e3, "target_force_n": force_n, "gelatin_stiffness_n_m": stiffness,
-        "truth_samples": score.samples, "truth_check_max_n": round(score.truth_check_max_n, 4),
-        "fri_cycles": stats.cycles, "late_replies": stats.late_replies,
-        "lost_packets": stats.lost_packets, "trips": stats.trips,
+        "friction": friction, "period_ms": period_s * 1e3,
+        "force_truth": "emulator contact law at the true (noise-free measured) probe motion, every "
+                       "cycle; checked against the emulator's own report (truth_check_max_n)",
+        "path": "lateral deviation of the true probe position from the planned line, sweep phase only",
+        "fri": {k: stats[k] for k in ("cycles", "late_replies", "lost_packets", "trips", "callback_errors")},
         "goals": {"force_rms_n": 0.5, "force_max_err_n": 1.5, "path_dev_max_mm": 1.0},
-        "anatomy": anatomy, "seed": seed, "wall_s": round(time.monotonic() - started, 1),
-    }
+        "anatomy": anatomy, "seed": seed, "load_average": list(os.getloadavg()),
+        "wall_s": round(time.monotonic() - started, 1),
+    })
+    return result
 
 
 def plot_sweep(series: dict, target_n: float, path: Path) -> Path:
-    """Force (true and estimated), target and lateral path deviation over one sweep, as a PNG."""
+    """Force (true and estimated) with its target, the force error, and the lateral path deviation."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    log = series["log"]
-    fig, (ax_f, ax_d) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    ax_f.plot(series["t"], log["force_n"], lw=0.6, alpha=0.6, color="C1",
-              label="estimate used by the controller")
-    ax_f.plot(series["t"], series["true_force"], lw=0.9, color="C0", label="true contact force")
+    log, t = series["log"], series["t"]
+    fig, (ax_f, ax_e, ax_d) = plt.subplots(3, 1, figsize=(9, 8), sharex=True,
+                                           gridspec_kw={"height_ratios": [3, 2, 2]})
+    ax_f.plot(t, log["force_n"], lw=0.6, alpha=0.7, color="C1", label="estimate used by the controller")
+    ax_f.plot(t, series["true_force"], lw=0.9, color="C0", label="true contact force")
     ax_f.plot(series["t_poll"], series["force_poll"], ".", ms=3, color="C3", label="emulator's own report")
-    ax_f.plot(series["t"], log["target_n"], "k--", lw=1.0, label="target")
-    ax_f.set_ylabel("force along probe axis (N)")
-    ax_f.set_ylim(-1.0, max(8.0, target_n * 1.6))
-    ax_f.legend(loc="lower right", fontsize=8)
-    for phase, colour in ((Phase.SEEK, "#eef"), (Phase.SETTLE, "#efe"), (Phase.RETRACT, "#fee")):
+    ax_f.plot(t, log["target_n"], "k--", lw=1.0, label="target")
+    ax_f.set_ylabel("force along\nprobe axis (N)")
+    ax_f.set_ylim(-0.5, max(8.0, target_n * 1.6))
+    ax_f.legend(loc="center left", fontsize=7)
+    sweep = log["phase"] == Phase.SWEEP
+    ax_e.plot(t[sweep], series["true_force"][sweep] - target_n, lw=0.8, color="C0", label="true - target",
+              zorder=3)
+    ax_e.plot(t[sweep], log["force_n"][sweep] - target_n, lw=0.6, alpha=0.7, color="C1",
+              label="estimate - target")
+    for y in (-0.5, 0.5):
+        ax_e.axhline(y, color="r", ls=":", lw=1.0)
+    ax_e.set_ylabel("force error\nin the sweep (N)")
+    ax_e.set_ylim(-0.6, 0.6)
+    ax_e.legend(loc="lower right", fontsize=7, ncol=2)
+    ax_d.plot(series["lateral_t"], series["lateral"] * 1e3, lw=0.9, color="C2")
+    ax_d.axhline(1.0, color="r", ls=":", lw=1.0, label="goal 1 mm")
+    ax_d.set_ylim(0.0, 1.1)
+    ax_d.set_ylabel("lateral deviation\nfrom the line (mm)")
+    ax_d.set_xlabel("time from the start of the line (s)")
+    ax_d.legend(loc="upper right", fontsize=7)
+    for phase, colour in ((Phase.APPROACH, "#f4f4f4"), (Phase.SEEK, "#eef"), (Phase.SETTLE, "#efe"),
+                          (Phase.RETRACT, "#fee")):
         mask = log["phase"] == phase
         if mask.any():
-            t = series["t"][mask]
-            for ax in (ax_f, ax_d):
-                ax.axvspan(t[0], t[-1], color=colour, lw=0)
-            ax_f.text(t[0], ax_f.get_ylim()[1] * 0.92, phase.name.lower(), fontsize=7)
-    ax_d.plot(series["lateral_t"], series["lateral"] * 1e3, lw=0.8, color="C2")
-    ax_d.axhline(1.0, color="r", ls=":", lw=1.0, label="goal 1 mm")
-    ax_d.set_ylabel("lateral deviation from line (mm)")
-    ax_d.set_xlabel("time from sweep start (s)")
-    ax_d.legend(loc="upper right", fontsize=8)
-    fig.suptitle("Force-controlled sweep L1 to L5 on the KUKA emulator (gelatin plane)")
+            for ax in (ax_f, ax_e, ax_d):
+                ax.axvspan(t[mask][0], t[mask][-1], color=colour, lw=0)
+            ax_f.text(t[mask][0], ax_f.get_ylim()[1] * 0.9, phase.name.lower(), fontsize=7)
+    fig.suptitle(series.get("title", "Force-controlled sweep on the KUKA emulator"), fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

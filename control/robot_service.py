@@ -10,19 +10,20 @@ calibration T_F_U converts: T_R_probe = T_R_U @ inv(T_F_U) @ T_F_probe.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from spinemotion.control.force import AdmittanceParams, EstimatorForce, ForceSource
+from spinemotion.control.force import AdmittanceParams, EstimatorForce, ForceSource, StreamForce
 from spinemotion.control.kinematics import LbrModel
-from spinemotion.control.safety import SafetyParams, SafetySupervisor, TripLog
+from spinemotion.control.safety import SafetyParams, SafetySupervisor, Trip, TripLog
 from spinemotion.control.sweep import SweepController, SweepParams, SweepTicket, plan_sweep
 from spinemotion.errors import CommandRejected
-from spinemotion.geometry import from_quat, inv
-from spinemotion.msgs import CommandReply, Pose, SimpleRequest, SweepRequest
+from spinemotion.geometry import from_quat, inv, make_T
+from spinemotion.msgs import CommandReply, Pose, ScanState, SimpleRequest, SweepRequest, Wrench
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +45,33 @@ def sweep_params_from_config(scan: object, limits: object | None = None) -> Swee
                                 else SweepParams.joint_limit_margin_rad),
         admittance=admittance,
     )
+
+
+# Image axes on the probe tool frame: columns along the tool's x, depth along its z (into the body),
+# out of plane along -y; the origin is the top-left pixel, half an image width to the -x side.
+R_PROBE_U = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def nominal_T_F_U(T_F_probe: np.ndarray, width_m: float) -> np.ndarray:
+    """The probe calibration by design (holder drawing): the image plane through the tool axis."""
+    return np.asarray(T_F_probe, dtype=float) @ make_T(R_PROBE_U, [-0.5 * width_m, 0.0, 0.0])
+
+
+def image_width_m(config: object) -> float:
+    """Width of the B-mode image: the ROI's columns (256 without one) times the column spacing."""
+    us = config.us  # type: ignore[attr-defined]
+    return (us.roi[2] if us.roi else 256) * us.spacing[0]
+
+
+def probe_calibration(config: object, T_F_probe: np.ndarray) -> np.ndarray:
+    """T_F_U from the calibration file of the rig config, else the nominal one (logged)."""
+    path = config.calibration.T_F_U  # type: ignore[attr-defined]
+    if path is not None:
+        from spinemotion.fusion.calibration import load_transform
+
+        return load_transform(path)
+    log.warning("calibration.T_F_U not set: sweeps use the nominal probe calibration of the holder")
+    return nominal_T_F_U(T_F_probe, image_width_m(config))
 
 
 def pose_to_T(pose: Pose, what: str) -> np.ndarray:
@@ -137,7 +165,10 @@ class ScanningStages:
                           request.speed or None)
         log.info("sweep: %.0f mm at %.1f mm/s, %.1f N", plan.length_m * 1e3,
                  (request.speed or self.sweep_params.speed_m_s) * 1e3, force)
-        return self.sweep.request(plan)
+        ticket = self.sweep.request(plan)
+        if not self.loop.is_active():  # commanding ended while planning: nobody would take it over
+            ticket.finish(False, "FRI commanding ended while the sweep was planned")
+        return ticket
 
     def handle_sweep(self, request: SweepRequest) -> CommandReply:
         ticket = self.start_sweep(request)
@@ -174,3 +205,58 @@ class ScanningStages:
         if np.any(p < lo) or np.any(p > hi):
             where = ", ".join(f"{v * 1e3:.0f}" for v in p)
             raise CommandRejected("sweep", f"{name} point ({where}) mm in R is outside the workspace box")
+
+
+# -- wiring into the robot node (drivers/kuka/node.py) ----------------------------------------------------
+
+def node_stages(node: object) -> ScanningStages:
+    """The stages of a `drivers.kuka.node.RobotNode`: its config, its loop's estimator and model, and
+    its FRI client looked up at call time (the node replaces the client after a fault)."""
+    config = node.config  # type: ignore[attr-defined]
+
+    def client():
+        if node.client is None:  # type: ignore[attr-defined]
+            raise CommandRejected("sweep", "the FRI loop is not running")
+        return node.client  # type: ignore[attr-defined]
+
+    loop = LoopAccess(
+        current_q=lambda: client().state.q_measured.copy(),
+        is_active=lambda: node.fault is None and node.client is not None and node.client.active,  # type: ignore[attr-defined]
+        is_held=lambda: client().command.source == "tripped",
+        rearm=lambda: client().rearm(),
+    )
+    estimator = node.estimator  # type: ignore[attr-defined]
+    force: ForceSource | None = None
+    if config.scan.force_source == "ft":
+        force = StreamForce(np.eye(3), lambda: estimator.T_R_F[:3, :3])
+    T_F_U = probe_calibration(config, node.T_F_probe)  # type: ignore[attr-defined]
+    return ScanningStages.for_estimator(config, estimator, T_F_U, loop, force)
+
+
+def serve_stages(stages: ScanningStages, bus: object, stop: threading.Event) -> threading.Thread:
+    """Serves `robot/cmd/sweep|retract|safety_stop`, subscribes `ft/wrench` when that is the force
+    source, and publishes every supervisor trip on `scan/state` from a thread of its own."""
+    bus.serve("sweep", SweepRequest, CommandReply, stages.handle_sweep)  # type: ignore[attr-defined]
+    bus.serve("retract", SimpleRequest, CommandReply, stages.handle_retract)  # type: ignore[attr-defined]
+    bus.serve("safety_stop", SimpleRequest, CommandReply, stages.handle_stop)  # type: ignore[attr-defined]
+    if isinstance(stages.sweep.force, StreamForce):
+        bus.subscriber("ft/wrench", Wrench, stages.sweep.force.on_wrench, maxlen=1)  # type: ignore[attr-defined]
+    publisher = bus.publisher("state", ScanState, node="scan")  # type: ignore[attr-defined]
+
+    def publish_trips() -> None:
+        while not stop.is_set():
+            for trip in stages.trips.take(timeout_s=0.2):
+                publisher.put(trip_message(trip, stages))
+
+    thread = threading.Thread(target=publish_trips, name="safety-trips", daemon=True)
+    thread.start()
+    return thread
+
+
+def trip_message(trip: Trip, stages: ScanningStages) -> ScanState:
+    """A trip as the scan state operators and the protocol see (status names the robot's end state)."""
+    status = "retracted" if trip.action == "retract" else "held"
+    return ScanState(stamp_ns=trip.stamp_ns, step="robot", status=f"safety_{status}",
+                     trip_reason=f"{trip.kind}: {trip.reason}",
+                     message=f"safety supervisor: {trip.reason}; robot {status}",
+                     progress=stages.sweep.ticket.progress if stages.sweep.ticket is not None else 0.0)

@@ -41,11 +41,14 @@ class SafetyParams:
     workspace_max_m: tuple[float, float, float] = (0.9, 0.5, 0.8)
     joint_limit_margin_rad: float = 0.05
     max_joint_speed_rad_s: Sequence[float] | float = 0.75
-    max_cartesian_speed_m_s: float = 0.1
+    max_cartesian_speed_m_s: float = 0.1      # while the sweep stage is busy (at or near the body)
+    max_free_speed_m_s: float = 0.5           # in any other motion (move_to in free space)
+    speed_tolerance: float = 1.05             # planners run exactly at their limits: allow rounding
     max_tracking_error_rad: float = 0.05
     min_fri_quality: int = Quality.GOOD
     force_cutoff_hz: float = 40.0          # the supervisor's own low-pass of the raw force estimate
     retract_timeout_s: float = 1.0
+    max_force_age_s: float = 0.1           # a force reading older than this, in contact: retract
 
     @classmethod
     def from_config(cls, limits: object, v_max: np.ndarray) -> SafetyParams:
@@ -57,6 +60,7 @@ class SafetyParams:
             joint_limit_margin_rad=limits.joint_limit_margin,  # type: ignore[attr-defined]
             max_joint_speed_rad_s=tuple(np.asarray(v_max) * limits.velocity_scale),  # type: ignore[attr-defined]
             max_cartesian_speed_m_s=limits.max_cartesian_speed,  # type: ignore[attr-defined]
+            max_free_speed_m_s=limits.max_free_space_speed,  # type: ignore[attr-defined]
             max_tracking_error_rad=limits.max_tracking_error,  # type: ignore[attr-defined]
             min_fri_quality=Quality[limits.min_fri_quality],  # type: ignore[attr-defined]
         )
@@ -103,6 +107,12 @@ class Retractor(Protocol):
     @property
     def retracting(self) -> bool: ...
 
+    @property
+    def in_contact(self) -> bool: ...
+
+    @property
+    def busy(self) -> bool: ...
+
     def emergency_retract(self, reason: str) -> None: ...
 
 
@@ -121,7 +131,8 @@ class SafetySupervisor:
         n = model.n_joints
         self._q_lo = model.q_min + params.joint_limit_margin_rad
         self._q_hi = model.q_max - params.joint_limit_margin_rad
-        self._qd_max = np.broadcast_to(np.asarray(params.max_joint_speed_rad_s, dtype=float), (n,)).copy()
+        qd_max = np.broadcast_to(np.asarray(params.max_joint_speed_rad_s, dtype=float), (n,))
+        self._qd_max = qd_max * params.speed_tolerance
         self._box_lo = np.asarray(params.workspace_min_m, dtype=float)
         self._box_hi = np.asarray(params.workspace_max_m, dtype=float)
         self._force_filter = LowPass(params.force_cutoff_hz)
@@ -166,11 +177,13 @@ class SafetySupervisor:
         retracting = self.retractor is not None and self.retractor.retracting
         if self._retract_started is not None and not retracting:
             self._retract_started = None  # the lift is over
-        if self.force_n <= limit:
+        stale = self.force.age_s() > self.params.max_force_age_s
+        if self.force_n <= limit and not (stale and self.retractor is not None and self.retractor.in_contact):
             return
         now = time.monotonic()
         if self._retract_started is None and self.retractor is not None:
-            reason = f"contact force {self.force_n:.1f} N above {limit:.1f} N"
+            reason = (f"contact force {self.force_n:.1f} N above {limit:.1f} N" if self.force_n > limit else
+                      f"no force reading from {self.force.name} for {self.force.age_s():.2f} s in contact")
             self._record("force", reason, "retract")
             self.retractor.emergency_retract(reason)
             self._retract_started = now
@@ -201,9 +214,12 @@ class SafetySupervisor:
                                       f"(limit {np.degrees(self._qd_max[j]):.1f} deg/s)")
         p = self.model.fk(q, PROBE)[:3, 3]
         v = float(np.linalg.norm(p - self._last_p)) / dt
-        if v > self.params.max_cartesian_speed_m_s:
-            self._hold("cartesian_speed", f"probe commanded at {v * 1e3:.0f} mm/s "
-                                          f"(limit {self.params.max_cartesian_speed_m_s * 1e3:.0f} mm/s)")
+        near_body = self.retractor is not None and self.retractor.busy
+        limit = self.params.max_cartesian_speed_m_s if near_body else self.params.max_free_speed_m_s
+        if v > limit * self.params.speed_tolerance:
+            where = "in a sweep" if near_body else "in free space"
+            self._hold("cartesian_speed", f"probe commanded at {v * 1e3:.0f} mm/s {where} "
+                                          f"(limit {limit * 1e3:.0f} mm/s)")
         if np.any(p < self._box_lo) or np.any(p > self._box_hi):
             where = ", ".join(f"{v * 1e3:.0f}" for v in p)
             self._hold("workspace", f"probe commanded to ({where}) mm in R, outside the workspace box")

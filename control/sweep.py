@@ -27,6 +27,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import pinocchio as pin
 from ruckig import InputParameter, Result, Ruckig, Synchronization, Trajectory
 from scipy.spatial.transform import Rotation
 
@@ -47,6 +48,11 @@ class Phase(enum.IntEnum):
     SWEEP = 4
     HOLD = 5
     RETRACT = 6
+
+
+CONTACT_PHASES = (Phase.SEEK, Phase.SETTLE, Phase.SWEEP, Phase.HOLD)
+# `JointCommand.source` per phase (robot/state's `controller`), made once: the loop allocates nothing
+SOURCES = {phase: f"sweep/{phase.name.lower()}" for phase in Phase}
 
 
 @dataclass
@@ -289,6 +295,34 @@ def _check_path(model: LbrModel, T0: np.ndarray, T1: np.ndarray, q: np.ndarray, 
     return q_end
 
 
+# -- the loop's IK -----------------------------------------------------------------------------------------
+
+class IkStep:
+    """One damped-least-squares step per cycle towards the reference, warm-started from the last command.
+
+    The reference moves at most ~0.1 mm per cycle, so one Gauss-Newton step from the previous
+    solution lands within micrometres (the error left is second order); a full iterative solve
+    (`control.kinematics.solve_ik`) would cost several times more of the 1 ms cycle for nothing.
+    Joint limits (with margin) are enforced by projection, as in solve_ik.
+    """
+
+    def __init__(self, model: LbrModel, damping: float = 1e-2, margin_rad: float = 0.06) -> None:
+        self.model, self.fid = model.model, model.frame_id(PROBE)
+        self.data = model.data
+        self.lo, self.hi = model.q_min + margin_rad, model.q_max - margin_rad
+        self._damp = damping**2 * np.eye(6)
+
+    def __call__(self, T_target: np.ndarray, q: np.ndarray) -> float:
+        """Moves q (in place) one step towards T_target; returns the position error before the step."""
+        pin.computeJointJacobians(self.model, self.data, q)  # forward kinematics and joint Jacobians
+        current = pin.updateFramePlacement(self.model, self.data, self.fid)
+        J = pin.getFrameJacobian(self.model, self.data, self.fid, pin.LOCAL)
+        err = pin.log6(current.actInv(pin.SE3(T_target[:3, :3], T_target[:3, 3]))).vector
+        q += J.T @ np.linalg.solve(J @ J.T + self._damp, err)
+        np.clip(q, self.lo, self.hi, out=q)
+        return float(np.sqrt(err[0] ** 2 + err[1] ** 2 + err[2] ** 2))
+
+
 # -- outcome and record ---------------------------------------------------------------------------------
 
 @dataclass
@@ -316,7 +350,7 @@ class SweepLog:
     """Per-cycle record of the last sweep, preallocated: what the bench and the plot read."""
 
     FIELDS = ("t_s", "phase", "force_n", "target_n", "offset_m", "ref_x", "ref_y", "ref_z",
-              "meas_x", "meas_y", "meas_z", "ik_residual_m")
+              "ik_error_m", "q1", "q2", "q3", "q4", "q5", "q6", "q7")  # q: measured joints
 
     def __init__(self, capacity: int) -> None:
         self.data = np.zeros((capacity, len(self.FIELDS)))
@@ -328,11 +362,19 @@ class SweepLog:
         self.t0 = time.monotonic()
 
     def append(self, phase: Phase, force_n: float, target_n: float, offset_m: float, p_ref: np.ndarray,
-               p_meas: np.ndarray, residual_m: float) -> None:
+               ik_error_m: float, q_measured: np.ndarray) -> None:
         if self.n < len(self.data):
-            self.data[self.n] = (time.monotonic() - self.t0, phase, force_n, target_n, offset_m, *p_ref,
-                                 *p_meas, residual_m)
+            row = self.data[self.n]
+            row[0], row[1], row[2] = time.monotonic() - self.t0, phase, force_n
+            row[3], row[4] = target_n, offset_m
+            row[5:8] = p_ref
+            row[8] = ik_error_m
+            row[9:16] = q_measured
             self.n += 1
+
+    def measured_positions(self, model: LbrModel) -> np.ndarray:
+        """Probe positions in R at the logged measured joints (FK off the loop, for scoring)."""
+        return np.array([model.fk(q, PROBE)[:3, 3] for q in self.data[: self.n, 9:16]]).reshape(-1, 3)
 
     def arrays(self) -> dict[str, np.ndarray]:
         rows = self.data[: self.n].copy()
@@ -352,7 +394,7 @@ class SweepController:
         self.params = params or SweepParams()
         self.admittance = AxialAdmittance(self.params.admittance)
         self.log = SweepLog(self.params.log_capacity)
-        self._ik = IkConfig(max_iterations=4, limit_margin_rad=self.params.joint_limit_margin_rad)
+        self._ik = IkStep(model, margin_rad=self.params.joint_limit_margin_rad)
         self._lock = threading.Lock()
         self._pending: SweepTicket | None = None
         self._pending_retract: tuple[str, SweepTicket] | None = None
@@ -381,6 +423,10 @@ class SweepController:
     @property
     def retracting(self) -> bool:
         return self.phase == Phase.RETRACT
+
+    @property
+    def in_contact(self) -> bool:
+        return self.phase in CONTACT_PHASES
 
     @property
     def ticket(self) -> SweepTicket | None:
@@ -479,7 +525,7 @@ class SweepController:
         if self.phase == Phase.RETRACT and not emergency:
             return
         params = self.plan_params
-        if self.phase in (Phase.SEEK, Phase.SETTLE, Phase.SWEEP, Phase.HOLD):
+        if self.phase in CONTACT_PHASES:
             self._v += self.admittance.speed_m_s * self._axis
         here = self._T_ref[:3, 3].copy()
         target = here - params.retract_height_m * self._axis
@@ -580,21 +626,19 @@ class SweepController:
 
     def _command_reference(self, state: MonitoringSample, command: JointCommand, force_n: float) -> None:
         """Reference = planned pose + d * a (in contact phases); one warm-started IK step to joints."""
-        contact = self.phase in (Phase.SEEK, Phase.SETTLE, Phase.SWEEP, Phase.HOLD)
+        contact = self.phase in CONTACT_PHASES
         d = self.admittance.offset_m if contact else 0.0
         self._T_ref[:] = self._T_line
         if contact:
             self._T_ref[:3, 3] += d * self._axis
-        ik = solve_ik(self.model, self._T_ref, self._q, PROBE, self._ik)
-        self._q[:] = ik.q
-        command.q[:] = ik.q
-        command.source = self.name
-        p_meas = self.model.fk(state.q_measured, PROBE)[:3, 3]
-        self.log.append(self.phase, force_n, self.admittance.target_force_n, d, self._T_ref[:3, 3], p_meas,
-                        ik.position_error_m)
-        if ik.position_error_m > self.params.max_ik_residual_m and self.phase != Phase.RETRACT:
-            self._start_retract(f"IK cannot follow the reference ({ik.reason or 'residual too large'})",
-                                emergency=False, failed=True)
+        error_m = self._ik(self._T_ref, self._q)
+        command.q[:] = self._q
+        command.source = SOURCES[self.phase]
+        self.log.append(self.phase, force_n, self.admittance.target_force_n, d, self._T_ref[:3, 3], error_m,
+                        state.q_measured)
+        if error_m > self.params.max_ik_residual_m and self.phase != Phase.RETRACT:
+            self._start_retract(f"IK cannot follow the reference ({error_m * 1e3:.1f} mm behind: a joint "
+                                "limit or singularity)", emergency=False, failed=True)
 
     def _set_phase(self, phase: Phase) -> None:
         self.phase = phase

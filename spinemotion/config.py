@@ -175,7 +175,8 @@ class SafetyLimits(Section):
     workspace_max: tuple[float, float, float] = (0.9, 0.5, 0.8)
     joint_limit_margin: float = Field(0.05, ge=0)            # rad kept from each position limit
     velocity_scale: float = Field(0.5, gt=0, le=1.0)         # of the iiwa's joint velocity limits
-    max_cartesian_speed: float = Field(0.1, gt=0)            # m/s of the probe
+    max_cartesian_speed: float = Field(0.1, gt=0)            # m/s of the probe during sweeps and holds
+    max_free_space_speed: float = Field(0.5, gt=0)           # m/s of the probe in other motions (move_to)
     max_joint_step: float = Field(0.002, gt=0)               # rad per FRI cycle
     max_tracking_error: float = Field(0.05, gt=0)            # rad between command and measurement
     min_fri_quality: Literal["FAIR", "GOOD", "EXCELLENT"] = "GOOD"

@@ -123,7 +123,7 @@ def test_force_spike_stops_and_retracts_within_50_ms(fresh: SweepRig) -> None:
     log = fresh.stages.sweep.log.arrays()
     t = log["t_s"] + fresh.stages.sweep.log.t0
     retract = t[log["phase"] == Phase.RETRACT]
-    ref_z, meas_z = log["ref_z"], log["meas_z"]
+    ref_z, meas_z = log["ref_z"], fresh.stages.sweep.log.measured_positions(fresh.model)[:, 2]
     i_detect = int(np.searchsorted(t, t_detect))
     moved = np.flatnonzero((t > t_detect) & (meas_z > meas_z[i_detect] + 0.5e-3))
     ref_y = log["ref_y"]

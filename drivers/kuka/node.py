@@ -78,6 +78,9 @@ class RobotNode:
         self.thread: threading.Thread | None = None
         self.fault: str | None = None
         self.sunrise: Any = None
+        from spinemotion.control.robot_service import node_stages
+
+        self.stages = node_stages(self)  # sweep + safety supervisor after the trajectory (issue 6)
 
     # -- life cycle ----------------------------------------------------------------------------
 
@@ -90,7 +93,7 @@ class RobotNode:
             host=rc.client_host, port=rc.fri_port, controller_host=rc.controller_host,
             receive_timeout_s=safety.fri_timeout_s, max_joint_step_rad=safety.max_joint_step,
             q_min=self.model.q_min + self.margin, q_max=self.model.q_max - self.margin,
-            controllers=[self.trajectory],
+            controllers=[self.trajectory, *self.stages.controllers],
         ).open()
         client.add_estimator(self.estimator)
         client.add_observer(self._publish_state, every=rc.state_decimation)
@@ -283,6 +286,9 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
         bus.serve("move_to", MoveToRequest, CommandReply, node.move_to)
         bus.serve("hold", SimpleRequest, CommandReply, node.hold)
         bus.serve("stop", SimpleRequest, CommandReply, node.stop)
+        from spinemotion.control.robot_service import serve_stages
+
+        serve_stages(node.stages, bus, stop)  # robot/cmd/sweep|retract|safety_stop, trips on scan/state
 
         def reset(request: Any) -> Any:
             """Re-opens FRI after a fault or a stop (an operator's decision, never automatic)."""
