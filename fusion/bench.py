@@ -71,10 +71,12 @@ def bench_registration(
     clock = time.perf_counter()
     result = register(model, cloud, direction, params, initial_offset=perturbation.T_coarse_offset)
     first_run_s = time.perf_counter() - clock
+    cpu_start = time.process_time()
     runs = [
         register(model, cloud, direction, params, initial_offset=perturbation.T_coarse_offset)
         for _ in range(repeats)
     ]
+    cpu_per_run = (time.process_time() - cpu_start) / repeats
     pick = lambda key: float(np.median([r.timings_s[key] for r in runs]))  # noqa: E731
     out = {
         "anatomy": anatomy,
@@ -92,10 +94,12 @@ def bench_registration(
         "fit_s": pick("fit"),
         "quality_s": pick("quality"),
         "registration_s": float(np.median([r.timings_s["total"] - r.timings_s["prepare"] for r in runs])),
+        "registration_cpu_s": cpu_per_run,
         "accuracy_mm": _median_mm(score(phantom, rig, poses_P, model, result.poses)),
         "coarse_accuracy_mm": _median_mm(score(phantom, rig, poses_P, model, result.coarse_poses)),
         "notes": "registration_s excludes prepare_s (model surface sampling, once per CBCT model); "
-        "timings are medians over the repeats, taken on a shared 2-core machine",
+        "timings are medians over the repeats, taken on a shared 2-core machine; registration_cpu_s is "
+        "this process's CPU time per run (all threads), which other users' load does not inflate",
     }
     try:
         o3d_poses, o3d_s = open3d_icp(model, result.cloud, result.coarse_poses, params.icp.max_distance)

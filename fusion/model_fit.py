@@ -38,10 +38,10 @@ class FitParams(BaseModel):
     eta: float = Field(0.5, ge=0, lt=1)  # smoothing constant
     alpha: float = Field(0.3, gt=0)  # learning rate
     level_weights: dict[str, float] = Field(default_factory=dict)  # w_l (default 1)
-    iterations: int = Field(40, ge=0, le=500)
+    iterations: int = Field(25, ge=0, le=500)
     epsilon: float = Field(0.02, gt=0)  # finite difference in a_l for the sign
     d_ref: float = Field(0.5e-3, gt=0)  # excess d_C + d_H95 / 2 that gives |sigma| ~ 0.76
-    tol: float = Field(1e-4, gt=0)
+    tol: float = Field(1e-3, gt=0)
     min_points: int = Field(30, ge=1)
     max_points: int = Field(300, ge=10)  # per level in the update loop (speed)
 
@@ -178,11 +178,8 @@ def _update_attenuation(
     alpha, last_sign = params.alpha, 0.0
     for _ in range(params.iterations):
         chamfer, hd95 = cost(_predicted(kin, level, a, D, params.pivot)[0])
-        lo, hi = max(a - params.epsilon, 0.0), min(a + params.epsilon, 1.0)
-        slope = (
-            cost(_predicted(kin, level, hi, D, params.pivot)[0])[0]
-            - cost(_predicted(kin, level, lo, D, params.pivot)[0])[0]
-        )
+        step = params.epsilon if a + params.epsilon <= 1.0 else -params.epsilon
+        slope = (cost(_predicted(kin, level, a + step, D, params.pivot)[0])[0] - chamfer) / step
         excess = max(chamfer - chamfer_reg, 0.0) + 0.5 * max(hd95 - hd95_reg, 0.0)
         sigma = -np.sign(slope) * np.tanh(excess / params.d_ref)
         if sigma * last_sign < 0:  # overshot the optimum: halve the rate (else it oscillates)
