@@ -85,3 +85,11 @@ def test_cloud_files_round_trip(tmp_path) -> None:
         np.testing.assert_array_equal(back.labels, cloud.labels)
     with pytest.raises(ConfigError, match="does not exist"):
         load_cloud(tmp_path / "missing.ply")
+    # the perception layer's compounded PLY (mm, uchar labels, 255 = unassigned) reads the same
+    from spinemotion.perception.compounding import LabelledCloud as PerceptionCloud
+    from spinemotion.perception.compounding import write_ply
+
+    labels = np.where(cloud.labels == 0, 255, cloud.labels).astype(np.uint8)
+    back = load_cloud(write_ply(PerceptionCloud(cloud.points, labels), tmp_path / "p.ply"))
+    np.testing.assert_allclose(back.points, cloud.points, atol=1e-6)
+    np.testing.assert_array_equal(back.labels, cloud.labels)
