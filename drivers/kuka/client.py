@@ -305,6 +305,7 @@ class FriClient:
             self._activate(state)
         else:
             cmd.q[:] = self._last_sent
+            cmd.source = "tripped" if self._tripped else "hold"  # until a controller claims the cycle
         if self._rearm and self._tripped:
             self._tripped, self._rearm = False, False
             self._activate(state)
