@@ -13,6 +13,8 @@ nodes:
     args: {out: runs/mock/session.mcap}
   # device emulators (mock_hw) and the drivers that talk to them over the real protocols
   - name: mock_phantom           # owns the phantom's bend (sim/phantom, sim/cmd/bend)
+  - name: mock_kuka              # KUKA controller: FRI on UDP, Sunrise channel on TCP, arm + gelatin contact
+  - name: robot                  # the FRI client's 1 kHz loop, robot/state, robot/cmd/*
   - name: mock_us                # US machine: MJPEG on us.url's port, OpenIGTLink on igtl_port
     args: {source: bmode, igtl_port: 18944, screen_size: [640, 480]}
   - name: mock_tracker           # NDI Polaris on a pty (symlinked at tracker.url)
@@ -32,8 +34,9 @@ robot:
   controller_host: 127.0.0.1     # the robot emulator
   fri_port: 30200
   sunrise_port: 30001
-  send_period_s: 0.001
+  send_period_s: 0.005            # 5 ms on the mock rig: CI machines share 2 cores (a real rig: 1 ms)
   state_decimation: 10
+  realtime_priority: 50          # SCHED_FIFO for the FRI loop where allowed (the node logs if refused)
 
 us:
   url: http://127.0.0.1:8090/stream.mjpg   # or igtl://127.0.0.1:18944 (then drop the roi)
