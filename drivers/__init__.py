@@ -3,4 +3,5 @@
 # This folder is installed as `spinemotion.drivers` (see setup.py); importing it under its folder name
 # would give a second copy of every module, with its own globals, so refuse that early.
 if __name__ != "spinemotion.drivers":
-    raise ImportError("import spinemotion.drivers, not drivers: the layer folders are mapped into the spinemotion package")
+    raise ImportError("import spinemotion.drivers, not drivers: "
+                      "the layer folders are mapped into the spinemotion package")
