@@ -279,7 +279,11 @@ class SunriseChannel:
     def external_wrench(self) -> np.ndarray:
         """The controller's estimate of the contact wrench at the tool: (Fx, Fy, Fz, Mx, My, Mz) in R."""
         r = self.request("force")
-        return np.concatenate([parse_vector(r["force"], 3, "force"), parse_vector(r["torque"], 3, "torque")])
+        try:
+            return np.concatenate([parse_vector(r["force"], 3, "force"),
+                                   parse_vector(r["torque"], 3, "torque")])
+        except KeyError as err:
+            raise ProtocolError(f"Sunrise force reply lacks {err.args[0]!r}: {r}") from err
 
     def bye(self) -> None:
         with contextlib.suppress(DeviceOperationError, DeviceUnavailableError, CommandRejected):
