@@ -9,12 +9,14 @@ generated `fri_pb2` keeps joint values unpacked (proto2 default), as the control
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from enum import IntEnum
 
 import numpy as np
 from google.protobuf.message import DecodeError, EncodeError
+from google.protobuf.unknown_fields import UnknownFieldSet
 
 from spinemotion.drivers.kuka import fri_pb2
 from spinemotion.errors import ProtocolError
@@ -143,7 +145,27 @@ def _fill(target: np.ndarray, values: object, what: str) -> None:
     values = list(values)  # type: ignore[call-overload]  # via a list: twice as fast as numpy's sequence path
     if len(values) != target.shape[0]:
         raise ProtocolError(f"FRI {what}: {len(values)} values, expected {target.shape[0]}")
+    if not math.isfinite(sum(values)):  # a NaN or inf anywhere makes the sum one; cheap at 1 kHz
+        raise ProtocolError(f"FRI {what}: non-finite value")
     target[:] = values
+
+
+def _enum_fields(*messages: str) -> tuple[tuple[str, dict[int, str]], ...]:
+    return tuple((name, {f.number: f.name for f in getattr(fri_pb2, cls).DESCRIPTOR.fields if f.enum_type})
+                 for name, cls in (m.split(":") for m in messages))
+
+
+_ENUM_FIELDS = _enum_fields("robotInfo:RobotInfo", "connectionInfo:ConnectionInfo", "ipoData:MessageIpoData")
+
+
+def _check_enums(msg: fri_pb2.FRIMonitoringMessage) -> None:
+    """proto2 parks an enum value it does not know among the unknown fields and reads the field's
+    default instead (safetyState 9 would read NORMAL_OPERATION): such a message is refused."""
+    for name, enum_tags in _ENUM_FIELDS:
+        for unknown in UnknownFieldSet(getattr(msg, name)):
+            if unknown.field_number in enum_tags:
+                raise ProtocolError(
+                    f"FRI {name}.{enum_tags[unknown.field_number]}: unknown value {unknown.data}")
 
 
 def _stamp_to_ns(sec: int, nanosec: int) -> int:
@@ -170,6 +192,7 @@ class MonitoringDecoder:
         if not msg.IsInitialized():
             missing = ", ".join(msg.FindInitializationErrors())
             raise ProtocolError(f"FRI monitoring message lacks required fields: {missing}")
+        _check_enums(msg)
         header = msg.header
         if header.messageIdentifier != MONITORING_MESSAGE_ID:
             raise ProtocolError(
