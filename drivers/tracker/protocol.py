@@ -39,6 +39,8 @@ crc16 = crcmod.predefined.mkCrcFun("crc-16")
 CR = b"\r"
 BX_START = b"\xc4\xa5"
 MM = 1e-3  # metres per millimetre
+MAX_TRANSLATION_MM = 10_000.0  # what TX can express (sign + 6 digits x 0.01 mm); BX floats beyond are garbage
+MAX_RMS_MM = 100.0             # a marker fit this bad is no pose at all
 
 # Baud rate codes of `COMM` (the first of its five parameter characters).
 BAUD_CODES = {9600: "0", 14400: "1", 19200: "2", 38400: "3", 57600: "4", 115200: "5",
@@ -299,6 +301,9 @@ def _pose_from_ndi(q_wxyz: np.ndarray, t_mm: np.ndarray) -> np.ndarray:
     norm = float(np.linalg.norm(q_wxyz))
     if not 0.9 < norm < 1.1:
         raise ProtocolError(f"tracker quaternion {q_wxyz.tolist()} is not a unit quaternion")
+    if not np.all(np.abs(t_mm) <= MAX_TRANSLATION_MM):  # NaN fails the comparison too
+        raise ProtocolError(f"tracker translation {t_mm.tolist()} mm is not finite or beyond "
+                            f"{MAX_TRANSLATION_MM:g} mm")
     q = q_wxyz / norm
     return from_quat([q[1], q[2], q[3], q[0]], t_mm * MM)
 
@@ -350,6 +355,8 @@ def _parse_tx_handle(record: str) -> ToolReading:
         q = np.array([_signed(rest[6 * i: 6 * i + 6], 5, "q") for i in range(4)]) * 1e-4
         t_mm = np.array([_signed(rest[24 + 7 * i: 31 + 7 * i], 6, "t") for i in range(3)]) * 0.01
         rms_mm = _signed(rest[45:51], 5, "error") * 1e-4
+        if rms_mm < 0:
+            raise ProtocolError(f"TX record for handle {handle}: negative RMS error {rms_mm} mm")
         status_text, frame_text = rest[51:59], rest[59:67]
         pose = (q, t_mm, rms_mm)
     if not (_is_hex(status_text) and len(status_text) == 8 and _is_hex(frame_text) and len(frame_text) == 8):
@@ -441,6 +448,8 @@ def _parse_bx_body(body: bytes) -> TrackingReply:
             reply.tools.append(ToolReading(handle, ToolState.MISSING, None, 0.0, port_status, frame))
             continue
         T = _pose_from_ndi(np.array(pose[:4]), np.array(pose[4:7]))
+        if not 0.0 <= pose[7] <= MAX_RMS_MM:
+            raise ProtocolError(f"BX handle {handle}: RMS error {pose[7]} mm is not within 0..{MAX_RMS_MM:g}")
         reply.tools.append(ToolReading(handle, _state_of(port_status, True), T, pose[7] * MM,
                                        port_status, frame))
     (reply.system_status,) = struct.unpack_from("<H", body, offset)
