@@ -11,6 +11,42 @@ import typer
 
 
 def register(groups) -> None:
+    @groups.root.command("scan")
+    def scan(
+        config: Path = typer.Option(None, "--config", "-c", help="Rig config YAML (default: the mock rig)."),
+        out: Path | None = typer.Option(None, "--out", help="Results folder (default: scan.out_dir/<time>)."),
+        launch: bool = typer.Option(False, "--launch", help="Start the config's nodes, stop them after."),
+        mock_inputs: bool = typer.Option(True, "--mock-inputs/--no-mock-inputs",
+                                         help="Mock rig without model/calibration files: make them first."),
+    ) -> None:
+        """Runs the scan protocol: calibration check, model, sweeps at each bend, registration, tracking."""
+        import json
+
+        from spinemotion.control.mock_inputs import needs_mock_inputs, prepare_mock_inputs
+        from spinemotion.control.protocol import run_scan
+        from spinemotion.core_cli import config_or_default
+
+        rig = config_or_default(config)
+        if mock_inputs and needs_mock_inputs(rig):
+            rig = prepare_mock_inputs(rig, Path("runs") / rig.rig / "mock_inputs")
+            typer.echo(f"mock rig: model {rig.scan.model}, calibration in {rig.calibration.T_C_O.parent}",
+                       err=True)
+        launcher = None
+        if launch:
+            from spinemotion.launch import Launcher
+
+            launcher = Launcher(rig, log_dir=Path("runs") / rig.rig / "logs")
+            launcher.start()
+            launcher.wait_until_up(120.0)
+        try:
+            summary = run_scan(rig, out_dir=out)
+        finally:
+            if launcher is not None:
+                launcher.stop()
+        typer.echo(json.dumps(summary, indent=2, default=str))
+        if summary["status"] != "done":
+            raise typer.Exit(1)
+
     @groups.bench.command("sweep")
     def bench_sweep(
         json_out: Path | None = typer.Option(None, "--json", help="Also write the result here."),

@@ -20,7 +20,7 @@ import numpy as np
 from spinemotion.control.force import AdmittanceParams, EstimatorForce, ForceSource, StreamForce
 from spinemotion.control.kinematics import LbrModel
 from spinemotion.control.safety import SafetyParams, SafetySupervisor, Trip, TripLog
-from spinemotion.control.sweep import SweepController, SweepParams, SweepTicket, plan_sweep
+from spinemotion.control.sweep import Phase, SweepController, SweepParams, SweepTicket, plan_sweep
 from spinemotion.errors import CommandRejected
 from spinemotion.geometry import from_quat, inv, make_T
 from spinemotion.msgs import CommandReply, Pose, ScanState, SimpleRequest, SweepRequest, Wrench
@@ -171,10 +171,18 @@ class ScanningStages:
         return ticket
 
     def handle_sweep(self, request: SweepRequest) -> CommandReply:
+        """A sweep replies when it is over (retracted); a hold (start == end) once it holds the contact,
+        and goes on holding until `retract` (the caller watches robot/state's controller)."""
         ticket = self.start_sweep(request)
         if not request.wait:
             return CommandReply(stamp_ns=time.time_ns(), accepted=True, done=False)
         timeout = 60.0 + 3.0 * ticket.plan.expected_duration_s()  # type: ignore[union-attr]
+        if ticket.plan is not None and ticket.plan.hold:
+            deadline = time.monotonic() + timeout
+            while ticket.phase != Phase.HOLD and not ticket.done.is_set() and time.monotonic() < deadline:
+                ticket.wait(0.02)
+            if ticket.phase == Phase.HOLD and not ticket.done.is_set():
+                return CommandReply(stamp_ns=time.time_ns(), accepted=True, done=True, reason="holding")
         if not ticket.wait(timeout):
             return CommandReply(stamp_ns=time.time_ns(), accepted=True, done=False,
                                 reason=f"sweep not finished after {timeout:.0f} s ({ticket.phase.name})")

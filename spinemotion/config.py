@@ -155,7 +155,7 @@ class ScanConfig(Section):
     sweep_margin: float = Field(0.015, ge=0)                 # m beyond the top and bottom level centres
     surface_cover: float = Field(0.015, ge=0)                # m of soft tissue expected over the bone
     bend_duration_s: float = Field(3.0, ge=0)                # mock: time the emulator takes to bend
-    tracking_duration_s: float = Field(0.0, ge=0)            # live-tracking hold; 0 = until stopped
+    tracking_duration_s: float = Field(10.0, ge=0)           # live-tracking hold; 0 = until confirmed
     out_dir: Path = Path("runs/scan")                        # protocol results (one folder per run)
 
     @field_validator("directions")

@@ -31,6 +31,7 @@ NODES: dict[str, str] = {
     "mock_ft": "spinemotion.mock_hw.ft.node:run",
     "robot": "spinemotion.drivers.kuka.node:run",
     "mock_kuka": "spinemotion.mock_hw.kuka.node:run",
+    "scan": "spinemotion.control.protocol:run_node",
 }
 
 

@@ -1,0 +1,307 @@
+"""The steps of the scan protocol (`control.protocol`), one small class each.
+
+A step reads and writes the shared `ScanContext`, reports progress through it, and raises ScanError
+with a reason an operator can act on. Steps that use the perception or fusion layers (or their
+nodes) import them inside `run` and warn, rather than fail or pretend, when they are missing.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+
+from spinemotion.control.protocol import (
+    ScanContext,
+    ScanError,
+    bend_request,
+    hold_pose_R,
+    sweep_poses_R,
+    sweep_request,
+)
+from spinemotion.errors import BusError, ConfigError, DeviceTimeoutError
+from spinemotion.geometry import inv
+from spinemotion.msgs import CommandReply, SimpleRequest
+
+OPTIONAL_NODES = {
+    "us": "no ultrasound frames: sweeps record nothing to compound",
+    "perception": "perception node not running: sweeps are not segmented or compounded, and live "
+                  "tracking has no L1 motion",
+    "fusion": "fusion node not running: live tracking publishes no vertebra poses",
+}
+
+
+def _call(ctx: ScanContext, node: str, verb: str, reason: str = "", timeout_s: float = 30.0) -> CommandReply:
+    request = SimpleRequest(stamp_ns=time.time_ns(), reason=reason)
+    try:
+        reply = ctx.bus.call(node, verb, request, CommandReply, timeout_s)  # type: ignore[attr-defined]
+    except (BusError, DeviceTimeoutError) as err:
+        raise ScanError(f"{node}/cmd/{verb}: {err}") from err
+    if not reply.accepted:
+        raise ScanError(f"{node}/cmd/{verb} rejected: {reply.reason}")
+    return reply
+
+
+class CalibrationCheck:
+    """The rig is ready: robot commanding with good FRI quality, the calibration chain loads."""
+
+    name, weight, direction = "calibration_check", 1.0, ""
+
+    def run(self, ctx: ScanContext) -> None:
+        from spinemotion.fusion.calibration import CalibrationChain
+
+        ctx.alive = ctx.bus.alive_nodes(timeout_s=1.0)  # type: ignore[attr-defined]
+        if "robot" not in ctx.alive:
+            raise ScanError("the robot node is not running (start the rig with `spinemotion up`)")
+        deadline = time.monotonic() + 30.0
+        while not ctx.robot.commanding():
+            if time.monotonic() > deadline:
+                state = ctx.robot.state
+                where = f"FRI session state {state.session_state}" if state else "no robot/state"
+                raise ScanError(f"the robot is not commanding after 30 s ({where})")
+            ctx.control.sleep(0.1)
+        ctx.progress(0.5)
+        try:
+            chain = CalibrationChain.from_config(ctx.config.calibration)
+        except ConfigError as err:
+            raise ScanError(f"calibration: {err}") from err
+        ctx.T_C_R, ctx.T_F_U = chain.T_C_R, chain.T_F_U
+        for node, consequence in OPTIONAL_NODES.items():
+            if node not in ctx.alive:
+                ctx.warn(consequence)
+
+
+class LoadModel:
+    """The neutral spine model from the CBCT (a `spinemotion cbct-model` folder)."""
+
+    name, weight, direction = "load_model", 1.0, ""
+
+    def run(self, ctx: ScanContext) -> None:
+        from spinemotion.fusion.spine_model import load_model
+
+        folder = ctx.config.scan.model
+        if folder is None:
+            raise ScanError("no neutral CBCT model: set scan.model to a folder written by "
+                            "`spinemotion cbct-model VOLUME --out DIR`")
+        try:
+            ctx.model = load_model(folder)
+        except ConfigError as err:
+            raise ScanError(f"neutral CBCT model: {err}") from err
+        ctx.results["model"] = {"folder": str(folder), "levels": list(ctx.model.levels)}  # type: ignore[attr-defined]
+        ctx.report.update(force=True, message=f"model {folder}: {', '.join(ctx.model.levels)}")  # type: ignore[attr-defined]
+
+
+class BendPhantom:
+    """To a maximal bend (or back to neutral): the mock emulator does it, an operator does it on a rig."""
+
+    weight = 1.0
+
+    def __init__(self, direction: str) -> None:
+        self.direction = direction
+        self.name = f"bend_{direction}"
+
+    def run(self, ctx: ScanContext) -> None:
+        if ctx.config.scan.unattended and "mock_phantom" in ctx.alive:
+            self._emulated(ctx)
+            return
+        bend = self.direction.replace("_", " ")
+        target = "neutral" if self.direction == "neutral" else f"its maximal {bend} bend"
+        ctx.report.update(force=True, status="waiting_operator",
+                          message=f"bend the phantom to {target}, then confirm (scan/cmd/confirm)")
+        ctx.control.wait_confirm()
+        ctx.report.update(force=True, status="running", message="")
+
+    def _emulated(self, ctx: ScanContext) -> None:
+        duration = ctx.config.scan.bend_duration_s
+        moves = [("neutral", 0.0)]
+        if self.direction != "neutral":
+            moves.append((self.direction, 1.0))
+        for i, (direction, fraction) in enumerate(moves):
+            _bend(ctx, bend_request(direction, fraction, duration))
+            ctx.control.sleep(duration + 0.2)
+            ctx.progress((i + 1) / len(moves))
+
+
+class Sweep:
+    """The force-controlled sweep L1..L5 at the current bend, recorded by the perception node."""
+
+    weight = 6.0
+
+    def __init__(self, direction: str) -> None:
+        self.direction = direction
+        self.name = f"sweep_{direction}"
+
+    def run(self, ctx: ScanContext) -> None:
+        if ctx.model is None or ctx.T_C_R is None:
+            raise ScanError("no model or calibration (the earlier steps did not run)")
+        scan = ctx.config.scan
+        start, end = sweep_poses_R(ctx.model, inv(ctx.T_C_R), ctx.image_width_m(), scan.sweep_margin,
+                                   scan.surface_cover)
+        expected = self._expected_s(ctx, start, end)
+        while True:
+            if "perception" in ctx.alive:
+                _call(ctx, "perception", "sweep_start", self.name)
+            reply = _run_robot_motion(ctx, sweep_request(start, end, scan.sweep_speed, scan.contact_force),
+                                      expected, self.name)
+            if reply is not None:
+                break  # done (or failed: below); None means paused and retracted: do it again
+        if not reply.done:
+            trip = ctx.robot.trips[-1].trip_reason if ctx.robot.trips else ""
+            raise ScanError(f"{self.name} failed: {reply.reason}", trip_reason=trip)
+        ctx.results.setdefault(self.direction, {})["sweep"] = {
+            "start_T_R_U": start.tolist(), "end_T_R_U": end.tolist(),
+            "length_mm": round(float(np.linalg.norm(end[:3, 3] - start[:3, 3])) * 1e3, 1)}
+
+    @staticmethod
+    def _expected_s(ctx: ScanContext, start: np.ndarray, end: np.ndarray) -> float:
+        scan = ctx.config.scan
+        line = float(np.linalg.norm(end[:3, 3] - start[:3, 3])) / scan.sweep_speed
+        return 8.0 + (scan.approach_height + 0.005) / 0.01 + line + scan.retract_height / 0.03
+
+
+def _run_robot_motion(ctx: ScanContext, request, expected_s: float, what: str) -> CommandReply | None:
+    """A blocking robot/cmd/sweep in a worker, watched: progress by time, pause -> retract (returns
+    None: redo), abort -> retract (raises Aborted). Returns the robot's reply otherwise."""
+    result: list = []
+
+    def call() -> None:
+        try:
+            result.append(ctx.robot.call("sweep", request, timeout_s=60.0 + 3.0 * expected_s))
+        except ScanError as err:
+            result.append(err)
+
+    worker = threading.Thread(target=call, name=f"{what}-call", daemon=True)
+    worker.start()
+    started = time.monotonic()
+    while worker.is_alive():
+        worker.join(0.1)
+        controller = ctx.robot.state.controller if ctx.robot.state else ""
+        ctx.report.update(progress=min((time.monotonic() - started) / expected_s, 0.99),
+                          message=f"robot: {controller}")
+        if ctx.control.abort_reason is not None or ctx.control.paused:
+            ctx.robot.retract(f"{what}: {'aborted' if ctx.control.abort_reason else 'paused'}")
+            worker.join(30.0)
+            ctx.control.wait_while_paused(lambda: ctx.report.update(
+                force=True, status="paused", message=f"{what} retracted; it restarts on resume"))
+            ctx.report.update(force=True, status="running", message="")
+            return None
+    outcome = result[0] if result else ScanError(f"{what}: no reply from the robot")
+    if isinstance(outcome, ScanError):
+        raise outcome
+    if not outcome.accepted:
+        raise ScanError(f"{what} rejected by the robot: {outcome.reason}")
+    return outcome
+
+
+class Compound:
+    """The perception node compounds the frames it recorded during the sweep into a labelled cloud."""
+
+    weight = 1.0
+
+    def __init__(self, direction: str) -> None:
+        self.direction = direction
+        self.name = f"compound_{direction}"
+
+    def run(self, ctx: ScanContext) -> None:
+        if "perception" not in ctx.alive:
+            ctx.warn(f"{self.name} skipped: no perception node")
+            return
+        reply = _call(ctx, "perception", "sweep_stop", f"sweep_{self.direction}", timeout_s=120.0)
+        ctx.results.setdefault(self.direction, {})["cloud"] = reply.reason
+
+
+class Register:
+    """Fusion registers the neutral model to the compounded cloud of this bend (in this process)."""
+
+    weight = 2.0
+
+    def __init__(self, direction: str) -> None:
+        self.direction = direction
+        self.name = f"register_{direction}"
+
+    def run(self, ctx: ScanContext) -> None:
+        cloud_path = ctx.results.get(self.direction, {}).get("cloud")
+        if not cloud_path:
+            ctx.warn(f"{self.name} skipped: no compounded cloud for {self.direction}")
+            return
+        try:
+            from spinemotion.fusion.cloud import load_cloud
+            from spinemotion.fusion.registration import register
+        except ImportError as err:
+            ctx.warn(f"{self.name} skipped: the fusion layer is not available ({err})")
+            return
+        result = register(ctx.model, load_cloud(cloud_path), self.direction)  # type: ignore[arg-type]
+        path = ctx.out_dir / f"registration_{self.direction}.json"
+        path.write_text(json.dumps({**result.as_dict(), "cloud": cloud_path}, indent=2) + "\n")
+        ctx.results[self.direction]["registration"] = str(path)
+
+
+class LiveTracking:
+    """The probe on L1 in the axial plane, held under force control while the spine moves."""
+
+    name, weight, direction = "live_tracking", 3.0, ""
+
+    def run(self, ctx: ScanContext) -> None:
+        if ctx.model is None or ctx.T_C_R is None:
+            raise ScanError("no model or calibration (the earlier steps did not run)")
+        scan, level = ctx.config.scan, ctx.config.perception.track_level
+        if level not in ctx.model.levels:  # type: ignore[attr-defined]
+            level = ctx.model.levels[0]  # type: ignore[attr-defined]
+        T = hold_pose_R(ctx.model, inv(ctx.T_C_R), level, ctx.image_width_m(), scan.surface_cover)
+        reply = ctx.robot.call("sweep", sweep_request(T, T, scan.sweep_speed, scan.contact_force), 120.0)
+        if not (reply.accepted and reply.done):
+            trip = ctx.robot.trips[-1].trip_reason if ctx.robot.trips else ""
+            raise ScanError(f"live tracking pose not reached: {reply.reason}", trip_reason=trip)
+        try:
+            self._track(ctx, level)
+        finally:
+            ctx.robot.retract("live tracking ended")
+
+    def _track(self, ctx: ScanContext, level: str) -> None:
+        scan = ctx.config.scan
+        emulated = scan.unattended and "mock_phantom" in ctx.alive and bool(scan.directions)
+        if "perception" in ctx.alive:
+            _call(ctx, "perception", "track_start", level)
+        if emulated:  # the phantom swings between neutral and 60 % of the first bend, as an operator does
+            _bend(ctx, bend_request(scan.directions[0], 0.6, oscillate=True, period_s=6.0))
+        ctx.report.update(force=True, message=f"holding on {level}: live tracking"
+                          + ("" if scan.tracking_duration_s else "; confirm to end"))
+        started = time.monotonic()
+        try:
+            self._hold_until_done(ctx, started)
+        finally:
+            if "perception" in ctx.alive:
+                try:
+                    reply = _call(ctx, "perception", "track_stop", level)
+                    ctx.results["tracking"] = {"level": level, "perception": reply.reason}
+                except ScanError as err:
+                    ctx.warn(f"live tracking: {err}")
+            if emulated:
+                _bend(ctx, bend_request("neutral", 0.0, 1.0))
+            ctx.results.setdefault("tracking", {})["duration_s"] = round(time.monotonic() - started, 1)
+
+    @staticmethod
+    def _hold_until_done(ctx: ScanContext, started: float) -> None:
+        duration = ctx.config.scan.tracking_duration_s
+        while duration <= 0 or time.monotonic() - started < duration:
+            if duration <= 0 and ctx.control.wait_confirm(timeout_s=0.2):
+                return
+            if duration > 0:
+                ctx.control.sleep(0.2)
+                ctx.progress((time.monotonic() - started) / duration)
+            controller = ctx.robot.state.controller if ctx.robot.state else ""
+            if controller != "sweep/hold":
+                trip = ctx.robot.trips[-1].trip_reason if ctx.robot.trips else ""
+                raise ScanError(f"the hold on the tracked vertebra ended (robot: {controller or 'no state'})",
+                                trip_reason=trip)
+
+
+def _bend(ctx: ScanContext, request) -> None:
+    try:
+        ctx.bus.call("sim", "bend", request, CommandReply, 5.0)  # type: ignore[attr-defined]
+    except (BusError, DeviceTimeoutError) as err:
+        raise ScanError(f"sim/cmd/bend {request.direction}: {err}") from err
+
+

@@ -1,0 +1,174 @@
+"""The scan protocol over Zenoh against the real robot node, the KUKA emulator (its own process, with fault
+hooks) and the phantom emulator node: the whole sequence, pause/resume/abort, and a lost FRI link mid-sweep.
+
+The neutral model is made from the phantom's meshes (fast; the CBCT path is `spinemotion scan`'s
+mock inputs) and the calibration files from the mock rig's truth."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from spinemotion.bus import Bus, free_port
+from spinemotion.config import NodeSpec, RigConfig
+from spinemotion.control.kinematics import PROBE, LbrModel
+from spinemotion.control.protocol import run_scan
+from spinemotion.drivers.kuka.node import run as run_robot
+from spinemotion.drivers.kuka.realtime import realtime_thread
+from spinemotion.fusion.calibration import save_calibration
+from spinemotion.fusion.spine_model import model_from_meshes_C, save_model
+from spinemotion.geometry import inv, make_T
+from spinemotion.mock_hw.device_world import RigTruth, image_frame_in_flange
+from spinemotion.mock_hw.kuka.process import EmulatorOptions, EmulatorProcess
+from spinemotion.mock_hw.phantom import phantom_from_config
+from spinemotion.mock_hw.phantom_node import run as run_phantom
+from spinemotion.msgs import CommandReply, RobotState, ScanState, SimpleRequest
+
+R_P_C = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # CBCT axes in the phantom frame
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory) -> dict[str, Path]:
+    """Model folder and calibration files of the mock rig (what a lab has before a scan)."""
+    out = tmp_path_factory.mktemp("lab")
+    config = RigConfig()
+    phantom = phantom_from_config(config.phantom)
+    truth = RigTruth()
+    T_C_P = inv(make_T(R_P_C, 0.5 * (phantom.bone_min_P + phantom.bone_max_P)))
+    meshes_C = {}
+    for level in phantom.levels:
+        mesh = phantom.anatomy.mesh_in_P(level)
+        mesh.apply_transform(T_C_P)
+        meshes_C[level] = mesh
+    save_model(model_from_meshes_C(meshes_C, R_P_C.T @ np.array([1.0, 0.0, 0.0])), out / "model")
+    T_C_O = T_C_P @ inv(truth.T_O_R @ phantom.T_R_P)
+    width = 256 * config.us.spacing[0]
+    paths = {"model": out / "model"}
+    for name, T in (("T_C_O", T_C_O), ("T_O_R", truth.T_O_R), ("T_F_U", image_frame_in_flange(width))):
+        paths[name] = save_calibration(out / f"{name}.json", "test truth", {}, T)
+    return paths
+
+
+@contextmanager
+def node(entry, config: RigConfig, name: str) -> Iterator[None]:
+    stop = threading.Event()
+    thread = threading.Thread(target=entry, args=(config, name, stop), daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+
+
+@pytest.fixture
+def rig(rig_config: RigConfig, lab: dict[str, Path], tmp_path: Path) -> Iterator[dict]:
+    """The KUKA emulator process (gelatin at the phantom's surface), the robot and phantom nodes."""
+    with EmulatorProcess(EmulatorOptions(plane_z=0.15, realtime_priority=50)) as emulator:
+        rig_config.robot = rig_config.robot.model_copy(update={
+            "sunrise_port": emulator.sunrise_address[1], "fri_port": free_port(), "send_period_s": 0.005,
+            "state_decimation": 2, "realtime_priority": 50})
+        rig_config.safety = rig_config.safety.model_copy(update={"max_joint_step": 0.01})
+        for name in ("T_C_O", "T_O_R", "T_F_U"):
+            setattr(rig_config.calibration, name, lab[name])
+        rig_config.scan = rig_config.scan.model_copy(update={
+            "model": lab["model"], "directions": ["left_lateral"], "sweep_speed": 0.04,
+            "approach_height": 0.01, "bend_duration_s": 0.3, "tracking_duration_s": 1.5, "out_dir": tmp_path})
+        rig_config.nodes = [NodeSpec(name="mock_phantom"), NodeSpec(name="robot")]
+        states: list[ScanState] = []
+        robot: list[RobotState] = []
+        with realtime_thread(40), Bus.from_config(rig_config, "test") as bus:
+            bus.subscriber("scan/state", ScanState, states.append)
+            bus.subscriber("robot/state", RobotState, lambda m: robot.__setitem__(slice(None), [m]))
+            with node(run_phantom, rig_config, "mock_phantom"), node(run_robot, rig_config, "robot"):
+                deadline = time.monotonic() + 30
+                while not (robot and robot[0].session_state == 4) and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                assert robot and robot[0].session_state == 4, "robot not commanding"
+                yield {"config": rig_config, "bus": bus, "states": states, "robot": robot,
+                       "emulator": emulator}
+
+
+def scan_in_thread(config: RigConfig) -> tuple[threading.Thread, list[dict]]:
+    out: list[dict] = []
+    thread = threading.Thread(target=lambda: out.append(run_scan(config)), daemon=True)
+    thread.start()
+    return thread, out
+
+
+def wait_state(states: list[ScanState], predicate, timeout_s: float, start: int = 0) -> ScanState:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for msg in states[start:]:
+            if predicate(msg):
+                return msg
+        time.sleep(0.05)
+    seen = [(s.step, s.status, s.message) for s in states]
+    raise AssertionError(f"no scan/state as expected; seen: {list(dict.fromkeys(seen))}")
+
+
+def probe_z(rig: dict) -> float:
+    q = np.array(rig["robot"][0].joint_position)
+    return float(LbrModel().fk(q, PROBE)[2, 3])
+
+
+def test_whole_protocol_runs_unattended_and_ends_retracted(rig: dict) -> None:
+    summary = run_scan(rig["config"])
+    assert summary["status"] == "done", summary
+    steps = [s.step for s in rig["states"] if s.status == "running" and s.step != "robot"]
+    assert list(dict.fromkeys(steps)) == [
+        "calibration_check", "load_model", "bend_left_lateral", "sweep_left_lateral", "compound_left_lateral",
+        "register_left_lateral", "bend_neutral", "live_tracking"]
+    warnings = " ".join(summary["warnings"])
+    assert "perception node not running" in warnings and "compound_left_lateral skipped" in warnings
+    sweep = summary["results"]["left_lateral"]["sweep"]
+    assert 150 < sweep["length_mm"] < 200  # L1..L5 of the procedural lumbar spine plus margins
+    assert summary["results"]["tracking"]["duration_s"] >= 1.5
+    final = rig["states"][-1]
+    assert final.status == "done" and final.overall_progress == pytest.approx(1.0)
+    assert rig["emulator"].stats()["force_R"][2] == 0.0 and probe_z(rig) > 0.16  # off the gelatin
+    assert (Path(summary["out_dir"]) / "scan.json").exists()
+
+
+def test_pause_retracts_resume_redoes_the_sweep_and_abort_retracts(rig: dict) -> None:
+    bus, states = rig["bus"], rig["states"]
+    thread, out = scan_in_thread(rig["config"])
+    wait_state(states, lambda s: s.step == "sweep_left_lateral" and "sweep/sweep" in s.message, 40.0)
+    bus.call("scan", "pause", SimpleRequest(reason="test"), CommandReply, 5.0)
+    wait_state(states, lambda s: s.status == "paused" and "retracted" in s.message, 20.0)
+    assert rig["emulator"].stats()["force_R"][2] == 0.0
+    n = len(states)
+    bus.call("scan", "resume", SimpleRequest(), CommandReply, 5.0)
+    wait_state(states, lambda s: s.step == "sweep_left_lateral" and "sweep/seek" in s.message, 30.0, start=n)
+    bus.call("scan", "abort", SimpleRequest(reason="operator test"), CommandReply, 5.0)
+    thread.join(30.0)
+    assert out and out[0]["status"] == "aborted" and "operator test" in out[0]["message"]
+    time.sleep(0.3)
+    assert rig["emulator"].stats()["force_R"][2] == 0.0
+    assert rig["robot"][0].controller in ("sweep/idle", "sweep/retract", "hold")
+
+
+def test_lost_fri_mid_sweep_ends_in_a_clear_error_with_the_robot_held(rig: dict) -> None:
+    states, emulator = rig["states"], rig["emulator"]
+    thread, out = scan_in_thread(rig["config"])
+    wait_state(states, lambda s: s.step == "sweep_left_lateral" and "sweep/sweep" in s.message, 40.0)
+    emulator.set_faults(silence_s=0.4)
+    thread.join(30.0)
+    assert out, "the protocol did not end"
+    summary = out[0]
+    assert summary["status"] == "error"
+    assert "sweep_left_lateral failed" in summary["message"] and "FRI" in summary["message"]
+    final = states[-1]
+    assert final.status == "error" and "FRI" in final.message
+    time.sleep(0.5)  # the robot node also halts the arm over the Sunrise channel; it settles on that
+    first = emulator.stats()
+    time.sleep(0.3)
+    second = emulator.stats()
+    assert first["session"] in ("MONITORING_WAIT", "MONITORING_READY")  # the controller holds the arm
+    assert np.abs(second["q"] - first["q"]).max() < 1e-5
