@@ -15,6 +15,7 @@ run and the crashes found. atheris is a dev-only dependency.
 
 from __future__ import annotations
 
+import atexit
 import json
 import math
 import os
@@ -188,7 +189,9 @@ def _ft_sensor():
 
     from spinemotion.drivers.ft.can_sensor import CanFtSensor
 
-    return CanFtSensor(lambda: can.Bus(interface="virtual", channel=f"fuzz-ft-{os.getpid()}"))
+    sensor = CanFtSensor(lambda: can.Bus(interface="virtual", channel=f"fuzz-ft-{os.getpid()}"))
+    atexit.register(sensor.shutdown)
+    return sensor
 
 
 def ft(data: bytes) -> None:

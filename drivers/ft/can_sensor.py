@@ -150,10 +150,10 @@ class CanFtSensor(ForceTorqueSensor):
     def _stamp(self, msg: can.Message) -> int:
         """The frame's receive time: the interface's timestamp when it reads the host clock."""
         now_ns = time.time_ns()
-        stamp_ns = int(msg.timestamp * 1e9) if msg.timestamp else now_ns
-        if abs(stamp_ns - now_ns) > 500_000_000:  # a device-relative clock: use ours
-            stamp_ns = now_ns
-        return stamp_ns - self.latency_ns
+        stamp_s = msg.timestamp or 0.0
+        # a device-relative clock, or a stamp that is no time at all (NaN, inf: socketcand's text): ours
+        ok = abs(stamp_s * 1e9 - now_ns) <= 500_000_000  # False for NaN, so int() below never sees one
+        return (int(stamp_s * 1e9) if ok else now_ns) - self.latency_ns
 
     def _pdo(self, pdo: protocol.Pdo, stamp_ns: int) -> None:
         if pdo.kind == "force":
