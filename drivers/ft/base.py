@@ -8,11 +8,12 @@ sample comes back with `valid=False` and its status bits, and the counters say w
 from __future__ import annotations
 
 import logging
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
 
+from spinemotion.drivers.device import Device
 from spinemotion.errors import DeviceOperationError, DeviceUnavailableError
 
 log = logging.getLogger(__name__)
@@ -45,7 +46,7 @@ class FtCounters:
         return dict(self.__dict__)
 
 
-class ForceTorqueSensor(ABC):
+class ForceTorqueSensor(Device):
     """Base of every F/T back end; `max_failures` failed reads in a row reopen the bus."""
 
     frame_id = "ft_sensor"
@@ -89,18 +90,3 @@ class ForceTorqueSensor(ABC):
 
     @abstractmethod
     def _reopen(self) -> None: ...
-
-    @abstractmethod
-    def _close(self) -> None: ...
-
-    def shutdown(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._close()
-
-    def __enter__(self) -> ForceTorqueSensor:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.shutdown()

@@ -9,12 +9,13 @@ half-built tracker never counts as open.
 from __future__ import annotations
 
 import logging
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
 
+from spinemotion.drivers.device import Device
 from spinemotion.errors import DeviceOperationError, DeviceUnavailableError
 
 log = logging.getLogger(__name__)
@@ -72,7 +73,7 @@ class TrackerCounters:
         return dict(self.__dict__)
 
 
-class Tracker(ABC):
+class Tracker(Device):
     """Base of every tracker back end; `max_failures` consecutive failed reads restart it."""
 
     def __init__(self, tool_names: list[str], max_failures: int = 3) -> None:
@@ -117,18 +118,3 @@ class Tracker(ABC):
     @abstractmethod
     def _reconnect(self) -> None:
         """Close the link and run the start-up sequence again; raise DeviceUnavailableError if it fails."""
-
-    @abstractmethod
-    def _close(self) -> None: ...
-
-    def shutdown(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._close()
-
-    def __enter__(self) -> Tracker:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.shutdown()

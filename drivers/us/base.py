@@ -9,12 +9,13 @@ and reconnects after `max_failures` failed grabs in a row.
 from __future__ import annotations
 
 import logging
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from spinemotion.drivers.device import Device
 from spinemotion.errors import DeviceOperationError, DeviceUnavailableError, ProtocolError
 
 log = logging.getLogger(__name__)
@@ -105,7 +106,7 @@ def crop(image: np.ndarray, roi: tuple[int, int, int, int] | None) -> np.ndarray
     return image[y:y + h, x:x + w]
 
 
-class FrameGrabber(ABC):
+class FrameGrabber(Device):
     """Base of every frame source; back ends implement `_grab`, `_reconnect`, `_close`."""
 
     def __init__(self, spacing: tuple[float, float] | None, roi: tuple[int, int, int, int] | None = None,
@@ -166,18 +167,3 @@ class FrameGrabber(ABC):
 
     @abstractmethod
     def _reconnect(self) -> None: ...
-
-    @abstractmethod
-    def _close(self) -> None: ...
-
-    def shutdown(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._close()
-
-    def __enter__(self) -> FrameGrabber:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.shutdown()
