@@ -27,6 +27,7 @@ LAYER_COMMANDS = [
     "spinemotion.drivers.kuka.cli",
     "spinemotion.drivers.devices_cli",
     "spinemotion.control.cli",
+    "spinemotion.control.demo_cli",
     "spinemotion.perception.cli",
     "spinemotion.fusion.cli",
 ]

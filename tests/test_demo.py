@@ -1,0 +1,64 @@
+"""The issue-9 integration test: a shorter `spinemotion demo` (one direction, a short live-tracking hold,
+a coarser neutral CBCT) through the real node graph — emulators and drivers in their own processes,
+talking over their wire protocols and Zenoh on loopback, on this test's own hub, rig name and device
+ports — scored against the simulator's truth and checked against the fusion issue's goals."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from spinemotion.control.demo import DemoOptions, derived_config, run_demo
+
+# fusion issue goals (mm): registration median <= 1.0 and mean <= 1.5 overall; motion median <= 1.2
+REGISTRATION_MEDIAN_MM, REGISTRATION_MEAN_MM, MOTION_MEDIAN_MM = 1.0, 1.5, 1.2
+
+
+def test_derived_config_uses_its_own_loopback_endpoints(tmp_path: Path) -> None:
+    a = derived_config(DemoOptions(out=tmp_path / "a", free_ports=True, rig="a"), tmp_path / "a")
+    b = derived_config(DemoOptions(out=tmp_path / "b", free_ports=True, rig="b"), tmp_path / "b")
+    assert a.zenoh.hub != b.zenoh.hub and a.zenoh.hub.startswith("tcp/127.0.0.1:")
+    assert a.robot.fri_port != b.robot.fri_port and a.ft.port != b.ft.port and a.us.url != b.us.url
+    assert str(tmp_path / "a") in a.tracker.url
+    names = [spec.name for spec in a.nodes]
+    assert {"recorder", "mock_kuka", "robot", "us", "perception", "fusion"} <= set(names)
+    assert a.node("recorder").args["out"] == str(tmp_path / "a" / "session.mcap")
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    options = DemoOptions(out=out, directions=["left_lateral"], tracking_duration_s=8.0, free_ports=True,
+                          rig=f"demotest{os.getpid()}", cbct_spacing_m=1.0e-3, hand_eye_poses=6)
+    return run_demo(options)
+
+
+def test_short_demo_runs_the_protocol_and_meets_the_fusion_goals(demo) -> None:
+    results = demo.results
+    assert results["scan"]["status"] == "done", results["scan"]
+    assert all(code == 0 for code in results["exit_codes"].values()), results["exit_codes"]
+    hand_eye = results["calibration"]["hand_eye_residuals"]
+    assert hand_eye["pairs"] >= 5 and hand_eye["translation_rms_mm"] < 0.5
+
+    registration = results["registration"]["overall"]
+    assert registration["median_mm"] <= REGISTRATION_MEDIAN_MM, registration
+    assert registration["mean_mm"] <= REGISTRATION_MEAN_MM, registration
+
+    tracking = results["tracking"]
+    assert tracking["poses_messages"] > 50, tracking.get("error")
+    assert tracking["tracking_hz"] > 10.0
+    assert tracking["overall"]["median_mm"] <= MOTION_MEDIAN_MM, tracking["overall"]
+    assert 0 < tracking["frame_to_pose_latency_p50_ms"] < 1000.0
+    assert any(d["contact_mean_N"] > 1.0 for d in results["forces"].values()), results["forces"]
+
+
+def test_short_demo_writes_session_results_and_a_self_contained_report(demo) -> None:
+    assert demo.files["session"].stat().st_size > 100_000
+    saved = json.loads(demo.files["results"].read_text())
+    assert saved["registration"]["overall"] == pytest.approx(demo.results["registration"]["overall"])
+    html = demo.files["report"].read_text()
+    assert html.count("data:image/png;base64,") >= 4  # registration picture, s(t), latency, force
+    assert "src=\"http" not in html and "Registration error per vertebra" in html
