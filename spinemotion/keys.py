@@ -32,7 +32,7 @@ STREAMS: dict[str, str] = {
 
 
 def check_chunk(chunk: str, what: str = "key chunk") -> str:
-    if not isinstance(chunk, str) or not _CHUNK.match(chunk):
+    if not isinstance(chunk, str) or not _CHUNK.fullmatch(chunk):  # match's `$` allows a final newline
         raise BusError(
             f"malformed {what} {chunk!r}: expected lower-case letters, digits, '_' or '-' "
             "(no '/', '*', '$' or '@')"
