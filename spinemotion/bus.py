@@ -35,6 +35,7 @@ Req = TypeVar("Req", bound=Message)
 Rep = TypeVar("Rep", bound=Message)
 
 PROTOBUF = "application/protobuf"
+MAX_SCHEMA_BYTES = 255  # Zenoh 1.10 panics (and poisons the link) sending a longer encoding schema
 
 
 def encoding_for(msg_type: type[Message]) -> zenoh.Encoding:
@@ -295,6 +296,8 @@ class Bus:
         return sub
 
     def put_raw(self, key: str, payload: bytes, schema: str | None) -> None:
+        if schema and len(schema.encode()) > MAX_SCHEMA_BYTES:
+            raise BusError(f"{key}: schema name of {len(schema.encode())} bytes exceeds {MAX_SCHEMA_BYTES}")
         encoding = (zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(schema) if schema
                     else zenoh.Encoding.ZENOH_BYTES)
         self.session.put(key, payload, encoding=encoding)
