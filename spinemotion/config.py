@@ -8,6 +8,7 @@ newtons, times seconds, as everywhere else in the code.
 
 from __future__ import annotations
 
+import reprlib
 from pathlib import Path
 from typing import Any, Literal
 
@@ -17,12 +18,18 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from spinemotion.errors import ConfigError
 
 BEND_DIRECTIONS = ("left_lateral", "right_lateral", "flexion")
+MAX_CONFIG_BYTES = 1 << 20   # a rig config is a few kB; anything this large is not one
+MAX_PROBLEMS = 20            # validation problems listed in one error (the rest are counted)
+_repr = reprlib.Repr()  # bounded reprs of bad values in error messages
+_repr.maxstring, _repr.maxother, _repr.maxlist, _repr.maxdict, _repr.maxlevel = 80, 80, 6, 6, 3
+_short = _repr.repr
 
 
 class Section(BaseModel):
-    """Base of every config section: unknown keys are errors (a typo must not pass silently)."""
+    """Base of every config section: unknown keys are errors (a typo must not pass silently), and so
+    are `.nan` and `.inf` (a limit of .inf would switch a safety check off)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=False, validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", frozen=False, validate_assignment=True, allow_inf_nan=False)
 
 
 class ZenohSettings(Section):
@@ -256,15 +263,24 @@ def load_config(path: str | Path | None = None) -> RigConfig:
         return RigConfig()
     path = Path(path)
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as err:
         raise ConfigError(f"{path}: cannot read config: {err.strerror or err}") from err
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{path}: {len(raw)} bytes is larger than any rig config ({MAX_CONFIG_BYTES})")
     try:
-        data = yaml.safe_load(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        bad = raw[err.start:err.start + 1]
+        raise ConfigError(f"{path}: not UTF-8 text (byte {err.start} is {bad!r})") from err
+    try:
+        data = yaml.load(text, Loader=_NoAliasLoader)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f"{path}:{mark.line + 1}" if mark is not None else str(path)
         raise ConfigError(f"{where}: not valid YAML: {getattr(err, 'problem', err)}") from err
+    except RecursionError as err:
+        raise ConfigError(f"{path}: YAML nested too deeply") from err
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -278,23 +294,45 @@ def load_config(path: str | Path | None = None) -> RigConfig:
     return config
 
 
+class _NoAliasLoader(yaml.SafeLoader):
+    """YAML without aliases: a few hundred bytes of nested aliases expand to billions of items
+    ("billion laughs"), and a rig config has no need of them (anchors alone are harmless)."""
+
+    def compose_node(self, parent: yaml.Node | None, index: object) -> yaml.Node | None:
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(None, None, f"alias *{event.anchor} is not allowed in a rig "
+                                              "config (write the value out)", event.start_mark)
+        return super().compose_node(parent, index)
+
+
 def _resolve_paths(config: RigConfig, base: Path) -> None:
     """Relative file paths in a config are relative to the config file's folder."""
-    for section in (config.calibration, config.zenoh, config.perception):
+    for section_name in ("calibration", "zenoh", "perception"):
+        section = getattr(config, section_name)
         for name, value in section:
-            if isinstance(value, Path) and not value.is_absolute():
+            if not isinstance(value, Path):
+                continue
+            if "\0" in str(value):
+                raise ConfigError(f"{config.source}: {section_name}.{name}: path {_short(str(value))} "
+                                  "contains a NUL byte")
+            if not value.is_absolute():
                 setattr(section, name, (base / value).resolve())
 
 
 def _describe(err: ValidationError, path: Path, text: str) -> str:
     lines = [f"{path}: invalid config ({err.error_count()} problem(s)):"]
-    for problem in err.errors():
+    problems = err.errors()
+    for problem in problems[:MAX_PROBLEMS]:
         loc = [str(p) for p in problem["loc"]]
         line = _line_of(text, problem["loc"])
         where = f"{path}:{line}" if line else str(path)
         got = problem.get("input")
-        got_text = "" if problem["type"] == "missing" else f" (got {got!r})"
-        lines.append(f"  {where}: {'.'.join(loc)}: {problem['msg']}{got_text}")
+        got_text = "" if problem["type"] == "missing" else f" (got {_short(got)})"
+        msg = problem["msg"] if len(problem["msg"]) <= 300 else problem["msg"][:300] + "..."
+        lines.append(f"  {where}: {'.'.join(loc)}: {msg}{got_text}")
+    if len(problems) > MAX_PROBLEMS:
+        lines.append(f"  ... and {len(problems) - MAX_PROBLEMS} more")
     return "\n".join(lines)
 
 
