@@ -24,6 +24,8 @@ from scipy.optimize import least_squares
 from spinemotion.errors import ConfigError
 from spinemotion.geometry import from_rotvec, inv, is_rigid, to_rotvec, transform_points
 
+MAX_RIG_DISTANCE_M = 10.0  # no two frames of a rig are farther apart; a larger translation is in mm
+
 
 def save_calibration(
     path: str | Path, kind: str, residuals: dict, T: np.ndarray | None = None, **values: float
@@ -48,10 +50,14 @@ def load_transform(path: str | Path) -> np.ndarray:
     path = Path(path)
     try:
         T = np.asarray(json.loads(path.read_text())["T"], dtype=float)
-    except (OSError, KeyError, ValueError, TypeError) as err:
+    except (OSError, KeyError, ValueError, TypeError, OverflowError, RecursionError) as err:
         raise ConfigError(f"{path}: not a calibration file with a 4x4 `T`: {err!r}") from err
     if T.shape != (4, 4) or not is_rigid(T, tol=1e-5):
         raise ConfigError(f"{path}: `T` is not a rigid 4x4 transform")
+    distance = float(np.linalg.norm(T[:3, 3]))
+    if distance > MAX_RIG_DISTANCE_M:
+        raise ConfigError(f"{path}: `T` translates {distance:g}, more than the {MAX_RIG_DISTANCE_M:g} m "
+                          "across any rig: millimetres instead of metres?")
     return T
 
 

@@ -30,6 +30,8 @@ from spinemotion.perception.compounding import (
 from spinemotion.perception.flow import DisplacementTracker, TrackStep, get_flow
 from spinemotion.perception.segmentation import VertebraLabeller, get_segmenter, unlabelled
 
+MAX_RIG_DISTANCE_M = 10.0  # no two frames of a rig are farther apart; a larger translation is in mm
+
 
 def load_transform(path: Path | None, what: str) -> np.ndarray:
     """A 4x4 rigid transform (metres) from a calibration JSON `{"T": [[...]]}`; identity for None."""
@@ -37,12 +39,14 @@ def load_transform(path: Path | None, what: str) -> np.ndarray:
         return np.eye(4)
     try:
         T = np.array(json.loads(Path(path).read_text())["T"], dtype=float)
-    except (OSError, ValueError, KeyError, TypeError) as err:
+    except (OSError, ValueError, KeyError, TypeError, OverflowError, RecursionError) as err:
         raise ConfigError(
             f"{path}: cannot read {what} (expected JSON with a 4x4 'T' in metres): {err}"
         ) from err
     if T.shape != (4, 4) or not is_rigid(T, tol=1e-4):
         raise ConfigError(f"{path}: {what} is not a rigid 4x4 transform")
+    if np.linalg.norm(T[:3, 3]) > MAX_RIG_DISTANCE_M:
+        raise ConfigError(f"{path}: {what} translates more than {MAX_RIG_DISTANCE_M:g} m: millimetres?")
     return T
 
 
