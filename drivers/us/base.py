@@ -80,15 +80,20 @@ class DropDetector:
 
 def to_gray8(image: np.ndarray) -> np.ndarray:
     """8-bit single-channel grey from grey, BGR, BGRA or 16-bit/float input."""
+    if image.dtype not in (np.uint8, np.uint16, np.float32, np.float64):
+        # int16, int32, ...: no known mapping to 8-bit grey; a cast would wrap values silently
+        raise ProtocolError(f"frame pixel type {image.dtype} is not uint8, uint16 or float")
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
-    if image.ndim == 3:
+    if image.ndim == 3 and image.shape[2] in (3, 4):
         code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
         image = cv2.cvtColor(image, code)
-    if image.ndim != 2:
-        raise ProtocolError(f"frame of shape {image.shape} is not a 2D image")
+    if image.ndim != 2 or image.size == 0:
+        raise ProtocolError(f"frame of shape {image.shape} is not a 2D grey, BGR or BGRA image")
     if image.dtype != np.uint8:
         if np.issubdtype(image.dtype, np.floating):
+            if not np.isfinite(image).all():
+                raise ProtocolError("frame has non-finite pixels")
             image = np.clip(image * (255.0 if image.max(initial=0) <= 1.0 else 1.0), 0, 255)
         elif image.dtype == np.uint16:
             image = image >> 8
