@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import socket
 import struct
 import threading
@@ -24,13 +25,16 @@ import numpy as np
 from pyigtl.messages import CRC64, ImageMessage, MessageBase
 
 from spinemotion.drivers.us.base import FrameGrabber, RawFrame
-from spinemotion.errors import ConfigError, DeviceTimeoutError, DeviceUnavailableError
+from spinemotion.errors import ConfigError, DeviceTimeoutError, DeviceUnavailableError, ProtocolError
 
 log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 18944
 QUEUE_FRAMES = 4
 MAX_BODY = 64 * 1024 * 1024
+SPACING_RANGE_M = (1e-6, 1e-2)  # m per pixel of any B-mode image; outside it the matrix is not in mm
+# what pyigtl raises on a malformed body (TypeError: it `raise`s a str for an unknown text encoding)
+_PYIGTL_ERRORS = (ValueError, struct.error, NotImplementedError, KeyError, IndexError, TypeError)
 _HEADER = struct.Struct("> H 12s 20s II Q Q")
 
 
@@ -53,6 +57,36 @@ def decode_message(header: bytes, body: bytes) -> tuple[dict, ImageMessage | Non
     message = ImageMessage()
     message.unpack(fields, body)
     return fields, message
+
+
+def frame_from_message(header: bytes, body: bytes, stamp_ns: int, device_name: str | None = None,
+                       ) -> RawFrame | None:
+    """The frame of one IMAGE message; None for other messages and other devices' images.
+
+    ProtocolError names what makes a message unusable: a bad CRC, a body pyigtl cannot unpack, an
+    image without pixels, a FrameNumber that is no integer, a pixel spacing that is not in mm.
+    """
+    try:
+        fields, message = decode_message(header, body)
+    except _PYIGTL_ERRORS as err:
+        raise ProtocolError(f"OpenIGTLink message does not decode: {err!r}") from err
+    if message is None or (device_name and fields["device_name"] != device_name):
+        return None
+    what = f"OpenIGTLink IMAGE from {fields['device_name']!r}"
+    image = np.asarray(message.image)
+    if image.ndim < 3 or image.size == 0:
+        raise ProtocolError(f"{what} has no pixels (shape {image.shape})")
+    frame_number = message.metadata.get("FrameNumber")
+    try:
+        number = int(frame_number) if frame_number is not None else None
+    except ValueError as err:
+        raise ProtocolError(f"{what}: FrameNumber {frame_number[:20]!r} is not an integer") from err
+    spacing = _spacing(message.ijk_to_world_matrix)
+    low, high = SPACING_RANGE_M
+    if not all(math.isfinite(s) and low <= s <= high for s in spacing):
+        raise ProtocolError(f"{what}: pixel spacing {spacing} m is not within {low:g}..{high:g} m")
+    return RawFrame(image=image[0], host_stamp_ns=stamp_ns, device_stamp_ns=round(fields["timestamp"] * 1e9),
+                    device_frame_number=number, spacing=spacing)
 
 
 class IgtlGrabber(FrameGrabber):
@@ -126,22 +160,14 @@ class IgtlGrabber(FrameGrabber):
 
     def _message(self, header: bytes, body: bytes, stamp_ns: int) -> None:
         try:
-            fields, message = decode_message(header, body)
-        except (ValueError, struct.error, NotImplementedError, KeyError) as err:
+            raw = frame_from_message(header, body, stamp_ns, self.device_name)
+        except ProtocolError as err:
             self.counters.bad_frames += 1
             self.bad_messages += 1
             log.warning("frame grabber %s: dropped a message: %s", self.url, err)
             return
-        if message is None or (self.device_name and fields["device_name"] != self.device_name):
+        if raw is None:
             return
-        frame_number = message.metadata.get("FrameNumber")
-        raw = RawFrame(
-            image=np.asarray(message.image)[0],
-            host_stamp_ns=stamp_ns,
-            device_stamp_ns=round(fields["timestamp"] * 1e9),
-            device_frame_number=int(frame_number) if frame_number is not None else None,
-            spacing=_spacing(message.ijk_to_world_matrix),
-        )
         with self._ready:
             self._frames.append(raw)
             self._ready.notify_all()
