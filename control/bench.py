@@ -14,6 +14,7 @@ plane) and scores it: force error against the true force, lateral path deviation
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import sys
 import threading
@@ -314,17 +315,43 @@ def phantom_line(anatomy: str, seed: int, margin_m: float = 0.015) -> tuple[np.n
     return p0, p1, z
 
 
+def sweep_bench_attempts(attempts: int = 3, **kwargs) -> dict:
+    """`sweep_bench`, run again (a fresh rig) when the FRI overlay was lost, up to `attempts` times.
+
+    The figures are those of the last run; the JSON lists why the earlier ones ended.
+    """
+    failed: list[str] = []
+    result: dict | None = None
+    runs = 0
+    while runs < max(1, attempts):
+        runs += 1
+        try:
+            result = sweep_bench(**kwargs)
+        except DeviceTimeoutError as err:  # commanding never started: the machine stalled at start
+            failed.append(str(err))
+            continue
+        if result["ok"] or "FRI" not in result["reason"]:
+            break
+        failed.append(f"{result['reason']} at {result['completed_fraction'] * 100:.0f} % of the line")
+    if result is None:
+        raise DeviceTimeoutError(f"no sweep could be run in {runs} attempts: {failed}")
+    return {**result, "attempts": runs, "failed_attempts": failed}
+
+
 def sweep_bench(anatomy: str = "procedural", seed: int = 0, speed_m_s: float = 0.01,
                 force_n: float = 5.0, stiffness: float = 2000.0, plot: Path | None = None,
-                friction: float = 0.2, period_s: float = 0.001) -> dict:
+                friction: float = 0.2, period_s: float = 0.001, tilt_deg: float = 0.0) -> dict:
     """One force-controlled sweep L1 -> L5 over the phantom's gelatin top on the emulator, scored.
 
     The phantom's gelatin top is flat (mock_hw.phantom: no crown by default), so the emulator's
     contact is that plane at the phantom's surface height, with the given stiffness and friction.
     A sweep that does not complete (e.g. the FRI overlay aborted on a stall of the machine) is
-    reported with `ok: false` and its reason, and scored over what it did.
+    reported with `ok: false` and its reason, and scored over what it did. `tilt_deg` plans the line
+    descending into the gelatin by that angle (as a line planned from the bone model is: the real
+    surface is found by force), so the force law must follow a ramp.
     """
     p0, p1, z = phantom_line(anatomy, seed)
+    p1[2] -= float(np.linalg.norm(p1 - p0)) * math.tan(math.radians(tilt_deg))
     started = time.monotonic()
     with SweepRig(plane_z=z, stiffness=stiffness, period_s=period_s) as rig:
         rig.emulator.set_contact(friction=friction)
@@ -357,7 +384,7 @@ def sweep_bench(anatomy: str = "procedural", seed: int = 0, speed_m_s: float = 0
     result.update({
         "sweep_length_mm": round(float(np.linalg.norm(p1 - p0)) * 1e3, 1),
         "speed_mm_s": speed_m_s * 1e3, "target_force_n": force_n, "gelatin_stiffness_n_m": stiffness,
-        "friction": friction, "period_ms": period_s * 1e3,
+        "friction": friction, "period_ms": period_s * 1e3, "line_tilt_deg": tilt_deg,
         "force_truth": "emulator contact law at the true (noise-free measured) probe motion, every "
                        "cycle; checked against the emulator's own report (truth_check_max_n)",
         "path": "lateral deviation of the true probe position from the planned line, sweep phase only",

@@ -57,12 +57,18 @@ def register(groups) -> None:
         stiffness: float = typer.Option(2000.0, "--stiffness", min=100.0, help="Gelatin stiffness, N/m."),
         friction: float = typer.Option(0.2, "--friction", min=0.0, max=1.0,
                                        help="Probe-gelatin friction (tangential N per normal N)."),
-        period_ms: int = typer.Option(1, "--period-ms", min=1, max=10, help="FRI send period."),
+        period_ms: int = typer.Option(2, "--period-ms", min=1, max=10,
+                                      help="FRI send period (the rig runs 1 ms; see docs/control)."),
+        tilt_deg: float = typer.Option(0.0, "--tilt-deg", min=0.0, max=15.0,
+                                       help="Plan the line descending into the gelatin by this angle."),
         plot: Path | None = typer.Option(None, "--plot", help="Write the force/deviation PNG here."),
+        attempts: int = typer.Option(3, "--attempts", min=1, max=10,
+                                     help="Fresh tries when the FRI overlay is lost (each one reported)."),
     ) -> None:
         """One force-controlled sweep L1 -> L5 over the phantom on the KUKA emulator, scored, as JSON."""
         from spinemotion.benchio import emit
-        from spinemotion.control.bench import sweep_bench
+        from spinemotion.control.bench import sweep_bench_attempts
 
-        emit(sweep_bench(anatomy, seed, speed_mm_s * 1e-3, force_n, stiffness, plot, friction,
-                         period_ms * 1e-3), json_out)
+        emit(sweep_bench_attempts(attempts, anatomy=anatomy, seed=seed, speed_m_s=speed_mm_s * 1e-3,
+                                  force_n=force_n, stiffness=stiffness, plot=plot, friction=friction,
+                                  period_s=period_ms * 1e-3, tilt_deg=tilt_deg), json_out)

@@ -21,7 +21,7 @@ from spinemotion.control.protocol import (
     sweep_poses_R,
     sweep_request,
 )
-from spinemotion.errors import BusError, ConfigError, DeviceTimeoutError
+from spinemotion.errors import BusError, ConfigError, DeviceTimeoutError, SpinemotionError
 from spinemotion.geometry import inv
 from spinemotion.msgs import CommandReply, SimpleRequest
 
@@ -29,7 +29,8 @@ OPTIONAL_NODES = {
     "us": "no ultrasound frames: sweeps record nothing to compound",
     "perception": "perception node not running: sweeps are not segmented or compounded, and live "
                   "tracking has no L1 motion",
-    "fusion": "fusion node not running: live tracking publishes no vertebra poses",
+    "fusion": "fusion node not running: no model on fusion/vertebrae for perception's vertebra labels, "
+              "and live tracking publishes no vertebra poses",
 }
 
 
@@ -232,7 +233,11 @@ class Register:
         except ImportError as err:
             ctx.warn(f"{self.name} skipped: the fusion layer is not available ({err})")
             return
-        result = register(ctx.model, load_cloud(cloud_path), self.direction)  # type: ignore[arg-type]
+        try:
+            result = register(ctx.model, load_cloud(cloud_path), self.direction)  # type: ignore[arg-type]
+        except SpinemotionError as err:  # the sweep is done and its cloud kept: the scan goes on
+            ctx.warn(f"{self.name} failed: {err} (the cloud {cloud_path} is kept for `spinemotion register`)")
+            return
         path = ctx.out_dir / f"registration_{self.direction}.json"
         path.write_text(json.dumps({**result.as_dict(), "cloud": cloud_path}, indent=2) + "\n")
         ctx.results[self.direction]["registration"] = str(path)
