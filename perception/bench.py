@@ -45,15 +45,26 @@ def bench_frames(n: int = 2, size: int = 256, seed: int = 0, shift_px: float = 1
     return frames
 
 
-def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 3) -> float:
+def timings_ms(fn: Callable[[], object], repeats: int, warmup: int = 3) -> dict[str, float]:
+    """Median and fastest wall time, and median CPU time of this process, per call (ms).
+
+    On a shared machine the wall time includes waiting for a core; the CPU time (all of this
+    process's threads) is what the call itself costs, and the fastest run is the nearest to an
+    idle core. All three are reported so a busy machine cannot pass for a slow method.
+    """
     for _ in range(warmup):
         fn()
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        w, c = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times) * 1e3)
+        cpu.append(time.process_time() - c)
+        wall.append(time.perf_counter() - w)
+    return {
+        "ms": float(np.median(wall) * 1e3),
+        "min_ms": float(np.min(wall) * 1e3),
+        "cpu_ms": float(np.median(cpu) * 1e3),
+    }
 
 
 def bench_perception(repeats: int = 30, threads: int = 1, sweep_frames: int = 200) -> dict:
@@ -67,13 +78,19 @@ def bench_perception(repeats: int = 30, threads: int = 1, sweep_frames: int = 20
         "repeats": repeats,
         "cpu_count": os.cpu_count(),
         "load_average_1min": round(os.getloadavg()[0], 2),
-        "seg_unet_ms": median_ms(lambda: unet.segment(a, SPACING), repeats),
-        "seg_classical_ms": median_ms(lambda: classical.segment(a, SPACING), repeats),
-        "flow_raft_ms": median_ms(lambda: raft.flow(a, b), repeats),
-        "flow_dis_ms": median_ms(lambda: dis.flow(a, b), repeats),
     }
-    result["seg_unet_plus_raft_ms"] = result["seg_unet_ms"] + result["flow_raft_ms"]
+    for name, fn in (
+        ("seg_unet", lambda: unet.segment(a, SPACING)),
+        ("seg_classical", lambda: classical.segment(a, SPACING)),
+        ("flow_raft", lambda: raft.flow(a, b)),
+        ("flow_dis", lambda: dis.flow(a, b)),
+    ):
+        for key, value in timings_ms(fn, repeats).items():
+            result[f"{name}_{key}"] = value
+    for key in ("ms", "min_ms", "cpu_ms"):
+        result[f"seg_unet_plus_raft_{key}"] = result[f"seg_unet_{key}"] + result[f"flow_raft_{key}"]
     result["goal_30hz_met"] = bool(result["seg_unet_plus_raft_ms"] <= FRAME_BUDGET_MS)
+    result["goal_30hz_met_on_cpu_time"] = bool(result["seg_unet_plus_raft_cpu_ms"] <= FRAME_BUDGET_MS)
     result.update(bench_compounding(unet, a, sweep_frames))
     return {k: round(v, 3) if isinstance(v, float) else v for k, v in result.items()}
 

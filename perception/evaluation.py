@@ -50,7 +50,7 @@ def eval_segmentation(
         m: {"dice": [], "pred_to_true": [], "assd": [], "per_anatomy": {}, "false_positive_frames": 0}
         for m in methods
     }
-    frames = 0
+    frames = no_bone = 0
     for anatomy, seed in simdata.held_out_anatomies():
         name = "lumbar-L1-L5" if anatomy != "procedural" else f"procedural-{seed}"
         per = {m: [] for m in methods}
@@ -59,6 +59,7 @@ def eval_segmentation(
         ):
             truth = label > 0
             frames += 1
+            no_bone += int(not truth.any())
             for m, seg in segmenters.items():
                 mask = seg.segment(image, spacing).mask
                 if not truth.any():  # no bone in view: any detection is a false positive frame
@@ -71,13 +72,19 @@ def eval_segmentation(
                 per[m].append(dice(mask, truth))
         for m in methods:
             scores[m]["per_anatomy"][name] = round(float(np.mean(per[m])), 4)
-    out = {"frames": frames, "anatomies": [a for a, _ in simdata.held_out_anatomies()], "methods": {}}
+    out = {
+        "frames": frames,
+        "frames_without_bone": no_bone,
+        "anatomies": [a for a, _ in simdata.held_out_anatomies()],
+        "methods": {},
+    }
     for m, s in scores.items():
         out["methods"][m] = {
             "dice_mean": round(float(np.mean(s["dice"])), 4),
             "surface_distance_pred_to_true": _summary(s["pred_to_true"]),
             "surface_distance_symmetric": _summary(s["assd"]),
             "dice_per_anatomy": s["per_anatomy"],
+            "false_positive_frames": s["false_positive_frames"],
         }
     return out
 

@@ -33,7 +33,7 @@ SPACING = (0.15e-3, 0.27e-3)
 def frame(i: int, tex: np.ndarray) -> np.ndarray:
     """Synthetic B-mode: speckle moving 1 px right per frame, a bone echo with a shadow."""
     moved = cv2.warpAffine(tex, np.float32([[1, 0, i], [0, 1, 0]]), tex.shape[::-1])
-    img = moved[16:16 + 128, 16:16 + 160].copy()
+    img = moved[16 : 16 + 128, 16 : 16 + 160].copy()
     img[70:73, 30:130] = 235
     img[73:, 30:130] *= 0.1
     return np.clip(img, 0, 255).astype(np.uint8)
@@ -41,7 +41,9 @@ def frame(i: int, tex: np.ndarray) -> np.ndarray:
 
 def pose_msg(T: np.ndarray) -> Pose:
     q, t = to_quat(T)
-    return Pose(position=Vector3(x=t[0], y=t[1], z=t[2]), orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
+    return Pose(
+        position=Vector3(x=t[0], y=t[1], z=t[2]), orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])
+    )
 
 
 def wait_until(predicate, timeout_s: float = 10.0) -> bool:
@@ -78,16 +80,32 @@ def test_masks_sweep_and_tracking_over_the_bus(node, tmp_path):
     frames = bus.publisher("frame", UsFrame, node="us")
     states = bus.publisher("state", RobotState, node="robot")
     time.sleep(0.5)
-    tex = cv2.GaussianBlur(np.random.default_rng(0).rayleigh(1, (160, 200)).astype(np.float32), (0, 0), 1.0) * 70
+    tex = (
+        cv2.GaussianBlur(np.random.default_rng(0).rayleigh(1, (160, 200)).astype(np.float32), (0, 0), 1.0)
+        * 70
+    )
     t0 = time.time_ns()
 
     def send(i: int) -> None:
         stamp = t0 + i * 33_000_000
         for k in range(-1, 2):  # robot states around the frame's stamp: the probe moves 1 mm per frame in z
-            states.put(RobotState(stamp_ns=stamp + k * 10_000_000, T_R_F=pose_msg(make_T(t=[0, 0, 1e-3 * (i + k / 3)]))))
+            states.put(
+                RobotState(
+                    stamp_ns=stamp + k * 10_000_000, T_R_F=pose_msg(make_T(t=[0, 0, 1e-3 * (i + k / 3)]))
+                )
+            )
         image = frame(i, tex)
-        frames.put(UsFrame(stamp_ns=stamp, frame_counter=i, width=image.shape[1], height=image.shape[0],
-                           spacing_x=SPACING[0], spacing_y=SPACING[1], data=image.tobytes()))
+        frames.put(
+            UsFrame(
+                stamp_ns=stamp,
+                frame_counter=i,
+                width=image.shape[1],
+                height=image.shape[0],
+                spacing_x=SPACING[0],
+                spacing_y=SPACING[1],
+                data=image.tobytes(),
+            )
+        )
         time.sleep(0.06)
 
     assert bus.call("perception", "sweep_start", SimpleRequest(), CommandReply).accepted

@@ -62,7 +62,7 @@ def export_onnx(
 
 def write_json(path: Path, data: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2))
+    path.write_text(json.dumps(data, indent=2, default=str))
 
 
 def load_init(model: torch.nn.Module, path: Path, prefix: str = "") -> int:

@@ -54,15 +54,43 @@ def crop_near_bone(a, b, flow, weight, rng: np.random.Generator):
     return [np.array(o) for o in out]
 
 
-def augment(a: np.ndarray, b: np.ndarray, flow: np.ndarray, rng: np.random.Generator):
+def move_bone_region(b: np.ndarray, flow: np.ndarray, near: np.ndarray, rng: np.random.Generator):
+    """Moves the bone (its echo, the shadow below and the tissue just above) of the second frame by a
+    random rigid shift blended smoothly into the still surroundings, plus a small smooth non-rigid
+    field, and adds that motion to the flow: the bone moves against the speckle, as in a bend."""
+    h, w = b.shape
+    region = np.maximum.accumulate(near.astype(np.float32), axis=0)  # the echo and its shadow below
+    region = cv2.GaussianBlur(region, (0, 0), 4.0)
+    shift = rng.uniform(-4, 4, 2).astype(np.float32)
+    smooth = cv2.resize(
+        rng.normal(0, 0.5, (2, 4, 4)).astype(np.float32).transpose(1, 2, 0),
+        (w, h),
+        interpolation=cv2.INTER_CUBIC,
+    )
+    motion = region[..., None] * shift + smooth  # D(y), pixels
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    moved = cv2.remap(
+        b, gx - motion[..., 0], gy - motion[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+    )
+    at = cv2.remap(
+        motion, gx + flow[..., 0], gy + flow[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
+    return moved, flow + at
+
+
+def augment(
+    a: np.ndarray, b: np.ndarray, flow: np.ndarray, rng: np.random.Generator, near: np.ndarray | None = None
+):
     a, b, flow = a.astype(np.float32), b.astype(np.float32), flow.astype(np.float32).copy()
     for i in range(len(a)):
+        if near is not None and near[i].any() and rng.random() < 0.7:
+            b[i], flow[i] = move_bone_region(b[i], flow[i], near[i], rng)
         if rng.random() < 0.5:
             a[i], b[i] = a[i][:, ::-1], b[i][:, ::-1]
             flow[i] = flow[i][:, ::-1]
             flow[i, ..., 0] *= -1
         if rng.random() < 0.6:  # the probe slides a little more: shift frame 2, the flow follows
-            t = rng.uniform(-4, 4, 2) * np.array([1.0, 0.5])
+            t = rng.uniform(-4, 4, 2)  # lateral slide and axial press, both up to 4 px
             b[i] = cv2.warpAffine(
                 b[i],
                 np.float32([[1, 0, t[0]], [0, 1, t[1]]]),
@@ -137,7 +165,7 @@ def main() -> None:
         a, b, flow, w = crop_near_bone(
             train["image0"][idx], train["image1"][idx], train["flow"][idx], weights[idx], rng
         )
-        a, b, flow = augment(a, b, flow, rng)
+        a, b, flow = augment(a, b, flow, rng, near=w > 1)
         frac = min(budget.elapsed_s / (60.0 * args.minutes), 1.0)
         for group in opt.param_groups:  # short warm-up, then cosine decay over the time budget
             group["lr"] = args.lr * min(1.0, (step + 1) / 200) * 0.5 * (1 + np.cos(np.pi * frac))

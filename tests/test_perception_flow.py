@@ -1,0 +1,91 @@
+"""Optical flow (RAFT through ONNX Runtime, DIS) and the L1 displacement tracker."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from spinemotion.config import PerceptionConfig
+from spinemotion.errors import DeviceInitError, ProtocolError
+from spinemotion.perception.flow import DisFlow, DisplacementTracker, get_flow, region_displacement
+from spinemotion.perception.flow.raft import RaftFlow
+from spinemotion.perception.flow.tracker import region_of
+
+
+def speckle(rng: np.random.Generator, shape=(256, 256)) -> np.ndarray:
+    """Smooth-ish speckle texture in float (so it can be shifted by sub-pixel amounts)."""
+    raw = rng.rayleigh(1.0, (shape[0] + 40, shape[1] + 40)).astype(np.float32)
+    return cv2.GaussianBlur(raw, (0, 0), 1.2) * 90
+
+
+def shifted(texture: np.ndarray, dx: float, dy: float, shape=(256, 256)) -> np.ndarray:
+    """The texture moved by (dx, dy) pixels, cropped to `shape`, as uint8."""
+    M = np.float32([[1, 0, dx], [0, 1, dy]])
+    moved = cv2.warpAffine(texture, M, texture.shape[::-1], flags=cv2.INTER_CUBIC)
+    return np.clip(moved[20 : 20 + shape[0], 20 : 20 + shape[1]], 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("method", ["dis", "raft"])
+def test_flow_recovers_a_known_shift_of_any_frame_size(method):
+    rng = np.random.default_rng(5)
+    flow_est = get_flow(PerceptionConfig(), method)
+    for shape in ((256, 256), (250, 190)):  # the second is padded to a multiple of 8 and cropped back
+        tex = speckle(rng, shape)
+        a, b = shifted(tex, 0, 0, shape), shifted(tex, 2.5, -1.0, shape)
+        flow = flow_est.flow(a, b)
+        assert flow.shape == (*shape, 2) and flow.dtype == np.float32
+        inner = flow[30:-30, 30:-30].reshape(-1, 2)
+        assert np.median(inner, axis=0) == pytest.approx([2.5, -1.0], abs=0.35)
+
+
+def test_flow_refuses_mismatched_frames():
+    with pytest.raises(ProtocolError, match="one size"):
+        DisFlow().flow(np.zeros((64, 64), np.uint8), np.zeros((64, 32), np.uint8))
+
+
+def test_a_user_raft_onnx_with_another_input_face_is_checked(tmp_path):
+    bad = tmp_path / "not_raft.onnx"
+    bad.write_bytes(b"not an onnx file")
+    with pytest.raises(DeviceInitError, match="cannot load"):
+        RaftFlow(bad)
+    with pytest.raises(DeviceInitError, match="not found"):
+        RaftFlow(tmp_path / "missing.onnx")
+
+
+def test_region_median_ignores_a_minority_of_wrong_vectors():
+    flow = np.zeros((50, 50, 2), np.float32)
+    flow[..., 0] = 1.5
+    rng = np.random.default_rng(0)
+    wrong = rng.random((50, 50)) < 0.3
+    flow[wrong] = rng.normal(0, 20, (wrong.sum(), 2))
+    region = np.zeros((50, 50), bool)
+    region[10:40, 10:40] = True
+    d, n = region_displacement(flow, region)
+    assert n == 900 and d == pytest.approx([1.5, 0.0], abs=0.3)
+    assert region_displacement(flow, np.zeros_like(region)) is None
+
+
+def test_region_band_reaches_above_and_below_the_surface():
+    mask = np.zeros((40, 40), bool)
+    mask[20, 20] = True
+    rows, cols = np.nonzero(region_of(mask, (0.5e-3, 0.5e-3), above_m=2e-3, below_m=1e-3, side_m=0.5e-3))
+    assert (rows.min(), rows.max(), cols.min(), cols.max()) == (16, 22, 19, 21)
+
+
+def test_tracker_integrates_the_bone_region_motion_in_metres():
+    rng = np.random.default_rng(7)
+    tex = speckle(rng)
+    spacing = (0.15e-3, 0.27e-3)
+    tracker = DisplacementTracker(DisFlow(), spacing)
+    mask = np.zeros((256, 256), bool)
+    mask[120:123, 60:200] = True
+    steps = []
+    for i in range(6):  # the texture moves 1.5 px right per frame
+        steps.append(tracker.update(shifted(tex, 1.5 * i, 0.0), mask, i))
+    assert steps[0] is None and all(s.valid for s in steps[1:])
+    assert tracker.total_m == pytest.approx([5 * 1.5 * spacing[0], 0.0], abs=0.4 * spacing[0])
+    # no bone in the earlier frame: the step is flagged and adds nothing
+    step = tracker.update(shifted(tex, 9.0, 0.0), np.zeros_like(mask), 6)
+    step = tracker.update(shifted(tex, 10.5, 0.0), mask, 7)
+    assert not step.valid and tracker.invalid_steps == 1
