@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from spinemotion.config import BEND_DIRECTIONS
 from spinemotion.errors import ConfigError
-from spinemotion.geometry import from_rotvec, inv, make_T, to_rotvec
+from spinemotion.geometry import exp_se3, from_rotvec, inv, log_se3, make_T, to_rotvec
 
 from .cloud import UNLABELLED, LabelledCloud
 from .icp import IcpParams, SurfaceTarget, constrained_icp
@@ -60,7 +60,9 @@ class CoarseParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     auto: bool = True
-    s_grid: list[float] = Field(default_factory=lambda: [-0.25, 0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75])
+    # bends from a quarter of the expected one the other way to three times it: the expected maximum is
+    # only a prior (a patient may bend far more or less than the phantom's nominal range)
+    s_grid: list[float] = Field(default_factory=lambda: [-0.25 + 0.25 * k for k in range(14)])
     manual_offset: list[float] | None = None
     points_per_level: int = Field(150, ge=20)
     robust_scale: float = Field(2e-3, gt=0)  # soft-L1 scale of the nearest-neighbour cost, m
@@ -249,6 +251,8 @@ def _kinematic_icp(
     points = np.vstack([sample[lv] for lv in moving])
     owner = np.concatenate([np.full(len(sample[lv]), i) for i, lv in enumerate(moving)])
     damping, iterations = 1e-3, 0
+    x_start = x.copy()
+    prior_weight = 1e-3 * np.sqrt(0.1 * len(points))  # one scale unit of offset ~ 10 % of points 1 mm off
     for iterations in range(1, params.max_iterations + 1):  # noqa: B007 (reported)
         poses = kinematic_poses(kin, x[0], x[1:])
         matched_L, normals_L = np.empty_like(points), np.empty_like(points)
@@ -265,7 +269,10 @@ def _kinematic_icp(
             t = np.stack([posed[lv][:3, 3] for lv in moving])[owner]
             diff = np.einsum("nij,nj->ni", R, matched_L) + t - points
             normal = np.einsum("nij,nj->ni", R, normals_L)
-            return np.concatenate([np.einsum("ni,ni->n", normal, diff), 0.3 * diff.ravel()])
+            # a weak prior on the driver offset: the bend s, not the offset, should carry the motion
+            # (both turn the driver, and without it the two trade off into a wrong minimum)
+            prior = prior_weight * (x_try[1:] - x_start[1:]) / _COARSE_SCALE[1:]
+            return np.concatenate([np.einsum("ni,ni->n", normal, diff), 0.3 * diff.ravel(), prior])
 
         r0 = residual(x)
         J = np.empty((len(r0), len(x)))
@@ -276,11 +283,24 @@ def _kinematic_icp(
         w = 1.0 / np.sqrt(1.0 + (r0 / params.robust_scale) ** 2)  # soft-L1 (IRLS) weights
         Js = J * _COARSE_SCALE
         H = (Js * w[:, None]).T @ Js
-        step = -np.linalg.solve(H + damping * np.diag(np.diag(H) + 1e-12), (Js * w[:, None]).T @ r0)
+        g = (Js * w[:, None]).T @ r0
+        cost0 = _soft_l1(r0, params.robust_scale)
+        for _ in range(6):  # Levenberg-Marquardt: accept a step only if it lowers the robust cost
+            step = -np.linalg.solve(H + damping * np.diag(np.diag(H) + 1e-12), g)
+            if _soft_l1(residual(x + step * _COARSE_SCALE), params.robust_scale) < cost0:
+                damping = max(damping * 0.3, 1e-6)
+                break
+            damping *= 10.0
+        else:
+            break  # no step lowers the cost with these matches: converged
         x = x + step * _COARSE_SCALE
         if np.max(np.abs(step)) < 1e-3:
             break
     return x, iterations
+
+
+def _soft_l1(r: np.ndarray, scale: float) -> float:
+    return float(np.sum(np.sqrt(1.0 + (r / scale) ** 2) - 1.0))
 
 
 def relabel(
@@ -304,6 +324,44 @@ def relabel(
     assign = ~labelled & (best < assign_distance)
     labels[move | assign] = nearest[move | assign] + 1
     return LabelledCloud(cloud.points, labels), int(move.sum() + assign.sum())
+
+
+def _fit_cost(target: SurfaceTarget, points: np.ndarray, T: np.ndarray, bound: float) -> float:
+    """Mean robust (capped) distance of points to the surface: which of two fits is better."""
+    d = target.match(points, T, bound)[0]
+    return float(np.mean(np.minimum(d, bound))) if len(d) else np.inf
+
+
+def fine_align(
+    model: SpineModel,
+    seen: dict[str, SurfaceTarget],
+    by_level: dict[str, np.ndarray],
+    coarse: dict[str, np.ndarray],
+    kin0: KinematicModel,
+    params: IcpParams,
+) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+    """Constrained ICP per vertebra, bottom up; a level whose ICP does not converge from the coarse
+    pose is tried again from its lower neighbour's registered motion, scaled by the attenuation
+    ratio (the chain's own prediction), and the better fit is kept. Large bends leave the coarse
+    driver far off, while the levels below, with more points, register well."""
+    levels = model.levels
+    poses, reports = {model.fixed: model.T_C_L0[model.fixed].copy()}, {}
+    for i in range(len(levels) - 2, -1, -1):
+        lv, below = levels[i], levels[i + 1]
+        pts = by_level[lv]
+        poses[lv], reports[lv] = constrained_icp(seen[lv], pts, coarse[lv], kin0.u, kin0.v, params)
+        a, a_below = kin0.attenuation[lv], kin0.attenuation[below]
+        if reports[lv]["converged"] or a_below <= 0 or len(pts) < params.min_points:
+            continue
+        D_below = poses[below] @ inv(model.T_C_L0[below])
+        P = make_T(t=poses[below][:3, 3])
+        start = P @ exp_se3(log_se3(inv(P) @ D_below @ P) * (a / a_below)) @ inv(P) @ model.T_C_L0[lv]
+        T2, report2 = constrained_icp(seen[lv], pts, start, kin0.u, kin0.v, params)
+        if _fit_cost(seen[lv], pts, T2, params.max_distance) < _fit_cost(
+            seen[lv], pts, poses[lv], params.max_distance
+        ):
+            poses[lv], reports[lv] = T2, {**report2, "restarted_from_chain": True}
+    return poses, reports
 
 
 def register(
@@ -343,11 +401,7 @@ def register(
     timings["coarse"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
-    poses, icp_reports = {model.fixed: model.T_C_L0[model.fixed].copy()}, {}
-    for lv in model.levels[:-1]:
-        poses[lv], icp_reports[lv] = constrained_icp(
-            seen[lv], by_level[lv], coarse[lv], kin0.u, kin0.v, params.icp
-        )
+    poses, icp_reports = fine_align(model, seen, by_level, coarse, kin0, params.icp)
     timings["icp"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
