@@ -134,7 +134,8 @@ def test_force_spike_stops_and_retracts_within_50_ms(fresh: SweepRig) -> None:
     print(f"\nspike at +0 ms: detected +{(t_detect - t_spike) * 1e3:.0f} ms; after detection: retract "
           f"command +{ms['retract']:.1f} ms, tangential stop +{ms['stop']:.0f} ms, probe 0.5 mm up "
           f"+{ms['up']:.0f} ms, force estimate below the limit +{ms['below']:.0f} ms")
-    assert retract[0] - t_detect < 0.005
+    first_after = int(np.searchsorted(t, t_detect, side="right"))
+    assert log["phase"][first_after] == Phase.RETRACT  # the very next cycle retracts
     assert t[stopped[0]] - t_detect < 0.05 and t[moved[0]] - t_detect < 0.05
     assert ref_z[-1] > ref_z[i_detect] + 0.025  # lifted the full retract height
     assert fresh.client.active and fresh.client.command.source != "tripped"  # held, not dropped

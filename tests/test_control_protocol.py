@@ -17,7 +17,7 @@ import pytest
 
 from spinemotion.bus import Bus, free_port
 from spinemotion.config import NodeSpec, RigConfig
-from spinemotion.control.kinematics import PROBE, LbrModel
+from spinemotion.control.kinematics import PROBE, LbrModel, solve_ik
 from spinemotion.control.protocol import run_scan
 from spinemotion.drivers.kuka.node import run as run_robot
 from spinemotion.drivers.kuka.realtime import realtime_thread
@@ -31,6 +31,14 @@ from spinemotion.mock_hw.phantom_node import run as run_phantom
 from spinemotion.msgs import CommandReply, RobotState, ScanState, SimpleRequest
 
 R_P_C = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # CBCT axes in the phantom frame
+# The arm starts 4 cm above the phantom's top instead of the home pose (the approach is then short).
+START_Q = solve_ik(LbrModel(), make_T(np.diag([-1.0, 1.0, -1.0]), [0.6, 0.0, 0.19]),
+                   np.radians([0.0, 30.0, 0.0, -60.0, 0.0, 90.0, 0.0]), PROBE).q
+
+
+# The shared meshes load in a second; the procedural anatomy (the fallback) takes far longer to make.
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "anatomy" / "lumbar-L1-L5"
+ANATOMY = str(SHARED) if SHARED.is_dir() else "procedural"
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +46,7 @@ def lab(tmp_path_factory) -> dict[str, Path]:
     """Model folder and calibration files of the mock rig (what a lab has before a scan)."""
     out = tmp_path_factory.mktemp("lab")
     config = RigConfig()
+    config.phantom.anatomy = ANATOMY
     phantom = phantom_from_config(config.phantom)
     truth = RigTruth()
     T_C_P = inv(make_T(R_P_C, 0.5 * (phantom.bone_min_P + phantom.bone_max_P)))
@@ -70,7 +79,7 @@ def node(entry, config: RigConfig, name: str) -> Iterator[None]:
 @pytest.fixture
 def rig(rig_config: RigConfig, lab: dict[str, Path], tmp_path: Path) -> Iterator[dict]:
     """The KUKA emulator process (gelatin at the phantom's surface), the robot and phantom nodes."""
-    with EmulatorProcess(EmulatorOptions(plane_z=0.15, realtime_priority=50)) as emulator:
+    with EmulatorProcess(EmulatorOptions(plane_z=0.15, realtime_priority=50, q0=list(START_Q))) as emulator:
         rig_config.robot = rig_config.robot.model_copy(update={
             "sunrise_port": emulator.sunrise_address[1], "fri_port": free_port(), "send_period_s": 0.005,
             "state_decimation": 2, "realtime_priority": 50})
@@ -80,6 +89,7 @@ def rig(rig_config: RigConfig, lab: dict[str, Path], tmp_path: Path) -> Iterator
         rig_config.scan = rig_config.scan.model_copy(update={
             "model": lab["model"], "directions": ["left_lateral"], "sweep_speed": 0.04,
             "approach_height": 0.01, "bend_duration_s": 0.3, "tracking_duration_s": 1.5, "out_dir": tmp_path})
+        rig_config.phantom = rig_config.phantom.model_copy(update={"anatomy": ANATOMY})
         rig_config.nodes = [NodeSpec(name="mock_phantom"), NodeSpec(name="robot")]
         states: list[ScanState] = []
         robot: list[RobotState] = []
@@ -128,7 +138,7 @@ def test_whole_protocol_runs_unattended_and_ends_retracted(rig: dict) -> None:
     warnings = " ".join(summary["warnings"])
     assert "perception node not running" in warnings and "compound_left_lateral skipped" in warnings
     sweep = summary["results"]["left_lateral"]["sweep"]
-    assert 150 < sweep["length_mm"] < 200  # L1..L5 of the procedural lumbar spine plus margins
+    assert 150 < sweep["length_mm"] < 260  # L1..L5 of a lumbar spine plus margins
     assert summary["results"]["tracking"]["duration_s"] >= 1.5
     final = rig["states"][-1]
     assert final.status == "done" and final.overall_progress == pytest.approx(1.0)
