@@ -168,8 +168,7 @@ class StreamForce:
             return
         f = msg.force  # type: ignore[attr-defined]
         with self._lock:
-            # the sensor measures the force of the probe on it; the tissue's force on the probe is that
-            self._force_S[:] = (f.x, f.y, f.z)
+            self._force_S[:] = (f.x, f.y, f.z)  # the tissue's force on the probe, in the sensor frame
             self._stamp = time.monotonic()
 
     def force_R(self) -> np.ndarray:

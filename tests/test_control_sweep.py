@@ -262,3 +262,17 @@ def test_reporter_publishes_changes_and_throttles_progress() -> None:
     report.update(status="done")
     assert published[0].status == "running" and published[-1].status == "done"
     assert len(published) < 10 and all(m.stamp_ns > 0 for m in published)
+
+
+def test_ft_stream_force_is_rotated_into_the_base_and_ages() -> None:
+    from spinemotion.control.force import StreamForce
+    from spinemotion.msgs import Vector3, Wrench
+
+    R_R_F = DOWN  # flange pointing down
+    source = StreamForce(np.eye(3), lambda: R_R_F)
+    assert source.age_s() == float("inf")
+    source.on_wrench(Wrench(force=Vector3(x=0.0, y=0.0, z=-5.0), valid=True))  # pushed back along -z_F
+    assert np.allclose(source.force_R(), [0.0, 0.0, 5.0]) and source.age_s() < 0.1
+    assert axial_force(source.force_R(), DOWN[:, 2]) == pytest.approx(5.0)
+    source.on_wrench(Wrench(force=Vector3(x=0.0, y=0.0, z=-50.0), valid=False))  # invalid: ignored
+    assert np.allclose(source.force_R(), [0.0, 0.0, 5.0])
