@@ -6,9 +6,14 @@ from __future__ import annotations
 import uuid
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 from spinemotion.bus import free_port
 from spinemotion.config import RigConfig, ZenohSettings
+
+# Property tests judge results, not speed: a shared 2-core CI machine must not fail them on a deadline.
+settings.register_profile("spinemotion", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("spinemotion")
 
 
 @pytest.fixture
