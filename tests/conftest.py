@@ -5,8 +5,14 @@ from __future__ import annotations
 
 import uuid
 
+import matplotlib
 import pytest
 from hypothesis import HealthCheck, settings
+
+matplotlib.use("Agg")
+# Import pyplot once, here, in the main thread: matplotlib's first import is not thread-safe
+# (a node thread and a test importing it together raise KeyError('PolyCollection:kwdoc')).
+import matplotlib.pyplot
 
 from spinemotion.bus import free_port
 from spinemotion.config import RigConfig, ZenohSettings
