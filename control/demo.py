@@ -25,6 +25,7 @@ import json
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,7 +40,8 @@ log = logging.getLogger(__name__)
 
 Progress = Callable[[str, float, str], None]  # (stage, overall fraction 0..1, message)
 
-GRAPH_NODES_LATE = ("perception", "fusion")  # started once their calibration / registrations exist
+GRAPH_NODES_LATE = ("perception", "fusion")
+COMMANDING_ACTIVE = 4  # FriSessionState  # started once their calibration / registrations exist
 
 
 @dataclass
@@ -51,13 +53,14 @@ class DemoOptions:
     seed: int = 0
     base_config: Path | None = None          # default: configs/mock.yaml (or the in-code mock rig)
     directions: list[str] | None = None      # default: the config's scan.directions
-    tracking_duration_s: float = 12.0
+    tracking_duration_s: float = 20.0
     rig: str = "demo"
     free_ports: bool = False                 # tests: own hub and device ports, so runs do not collide
     sweep_margin: float | None = None        # m beyond the top/bottom level (None: the config's)
     hand_eye_poses: int = 8
-    cbct_spacing_m: float | None = None      # None: the simulator's default voxel
-    up_timeout_s: float = 120.0
+    cbct_spacing_m: float | None = None      # None: the simulator default, 0.5 mm (1 mm merges levels)
+    cbct_cache: Path | None = None           # keep the neutral CBCT and model here (per phantom), not in DIR
+    up_timeout_s: float = 300.0             # emulators build their phantom first (slow on a busy machine)
 
 
 @dataclass
@@ -197,9 +200,22 @@ def calibrate_hand_eye(bus, config: RigConfig, count: int, stop: threading.Event
     from spinemotion.fusion.calibration import hand_eye
     from spinemotion.msgs import CommandReply, MoveToRequest, RobotState, TrackerTools
 
-    states = bus.subscriber("robot/state", RobotState, maxlen=64)
-    tools = bus.subscriber("tracker/tools", TrackerTools, maxlen=64)
-    start = _wait_commanding(states, stop)
+    flange: deque = deque(maxlen=500)
+    marker: deque = deque(maxlen=500)
+
+    def on_state(msg: RobotState) -> None:
+        if msg.HasField("T_R_F"):
+            flange.append((int(msg.stamp_ns), _pose_T(msg.T_R_F)))
+
+    def on_tools(msg: TrackerTools) -> None:
+        for tool in msg.tools:
+            if tool.name == "probe" and tool.status == 0:  # TOOL_OK
+                marker.append((int(msg.stamp_ns), _pose_T(tool.T_O_T)))
+
+    states = bus.subscriber("robot/state", RobotState, on_state, maxlen=64)
+    tools = bus.subscriber("tracker/tools", TrackerTools, on_tools, maxlen=64)
+    notes: list[str] = []
+    start = _wait_commanding(bus, states, stop, notes)
     T_R_F0 = _pose_T(start.T_R_F)
     tip_F = tool_transform(config.robot.tool_xyz, config.robot.tool_rpy)[:3, 3]
     pairs_R_F, pairs_O_M, skipped = [], [], []
@@ -220,52 +236,80 @@ def calibrate_hand_eye(bus, config: RigConfig, count: int, stop: threading.Event
             continue
         if i == len(targets) - 1:
             break  # back at the start pose
-        time.sleep(0.4)  # settle; then average what both devices report while still
-        T_R_F, T_O_M = _still_pair(states, tools, 0.6)
-        if T_O_M is None:
-            skipped.append(f"pose {i}: probe marker not seen")
+        pair = _still_pair(flange, marker, T)
+        if isinstance(pair, str):
+            skipped.append(f"pose {i}: {pair}")
             continue
-        pairs_R_F.append(T_R_F)
-        pairs_O_M.append(T_O_M)
+        pairs_R_F.append(pair[0])
+        pairs_O_M.append(pair[1])
     states.undeclare()
     tools.undeclare()
     T_O_R, T_F_M, residuals = hand_eye(pairs_R_F, pairs_O_M)
     residuals["skipped"] = skipped
+    residuals["notes"] = notes
     residuals["T_F_M"] = T_F_M.tolist()
     return T_O_R, residuals
 
 
-def _wait_commanding(states, stop: threading.Event, timeout_s: float = 60.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not stop.is_set():
-        msg = states.latest()
-        if msg is not None and msg.session_state == 4 and msg.HasField("T_R_F"):
-            return msg
-        time.sleep(0.1)
-    raise SpinemotionError(f"hand-eye: the robot was not commanding within {timeout_s:.0f} s")
+def _wait_commanding(bus, states, stop: threading.Event, notes: list[str], timeout_s: float = 20.0):
+    """The robot's latest state once it commands; one robot/cmd/reset (noted) when it does not."""
+    for attempt in range(2):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not stop.is_set():
+            msg = states.latest()
+            if msg is not None and msg.session_state == COMMANDING_ACTIVE and msg.HasField("T_R_F"):
+                return msg
+            time.sleep(0.1)
+        if attempt == 0:
+            notes.append(rearm_robot(bus, "before hand-eye calibration"))
+    raise SpinemotionError(f"hand-eye: the robot was not commanding within {timeout_s:.0f} s of a reset")
 
 
-def _still_pair(states, tools, window_s: float) -> tuple[np.ndarray, np.ndarray | None]:
-    """Mean flange pose and mean probe-marker pose over a short still window."""
+def rearm_robot(bus, when: str) -> str:
+    """robot/cmd/reset, as the unattended operator: on a starved 2-core machine the FRI link can miss
+    its 100 ms deadline, and the robot node (rightly) waits for an operator's reset. Returns the note."""
+    from spinemotion.msgs import CommandReply, SimpleRequest
+
+    reply = bus.call("robot", "reset", SimpleRequest(stamp_ns=time.time_ns(), reason=f"demo: {when}"),
+                     CommandReply, 20.0)
+    note = f"the FRI session had left commanding {when}; re-armed with robot/cmd/reset"
+    log.warning("demo: %s (%s)", note, reply.reason or "ok")
+    return note
+
+
+def _mean_pose(Ts: list[np.ndarray]) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
-    flange, marker = [], []
-    deadline = time.monotonic() + window_s
-    while time.monotonic() < deadline:
-        state, frame = states.latest(), tools.latest()
-        if state is not None:
-            flange.append(_pose_T(state.T_R_F))
-        if frame is not None:
-            for tool in frame.tools:
-                if tool.name == "probe" and tool.status == 0:
-                    marker.append(_pose_T(tool.T_O_T))
-        time.sleep(0.02)
+    R = Rotation.from_matrix(np.stack([T[:3, :3] for T in Ts])).mean().as_matrix()
+    return make_T(R, np.mean([T[:3, 3] for T in Ts], axis=0))
 
-    def mean(Ts: list[np.ndarray]) -> np.ndarray:
-        R = Rotation.from_matrix(np.stack([T[:3, :3] for T in Ts])).mean().as_matrix()
-        return make_T(R, np.mean([T[:3, 3] for T in Ts], axis=0))
 
-    return mean(flange), (mean(marker) if len(marker) >= 3 else None)
+def _spread_m(Ts: list[np.ndarray]) -> float:
+    p = np.array([T[:3, 3] for T in Ts])
+    return float(np.max(np.linalg.norm(p - p.mean(axis=0), axis=1)))
+
+
+def _still_pair(flange: list, marker: list, target: np.ndarray, window_s: float = 0.6,
+                tries: int = 6) -> tuple[np.ndarray, np.ndarray] | str:
+    """Mean flange and probe-marker poses over a window in which both were still (by their own
+    stamps: a loaded machine delivers tracker frames late), or why there was none."""
+    reason = "no samples"
+    for _ in range(tries):
+        since = time.time_ns()
+        time.sleep(window_s)
+        F = [T for t, T in list(flange) if t >= since]
+        M = [T for t, T in list(marker) if t >= since]
+        if len(F) < 3 or len(M) < 5:
+            reason = f"{len(F)} robot states and {len(M)} marker poses in {window_s} s"
+            continue
+        if _spread_m(F) > 0.1e-3 or _spread_m(M) > 1.0e-3:
+            reason = f"still moving (flange {_spread_m(F) * 1e3:.2f} mm, marker {_spread_m(M) * 1e3:.2f} mm)"
+            continue
+        T_R_F = _mean_pose(F)
+        if np.linalg.norm(T_R_F[:3, 3] - target[:3, 3]) > 2e-3:
+            return "the flange is not at the target"
+        return T_R_F, _mean_pose(M)
+    return reason
 
 
 # -- 4. the run: what the scorer hears on the bus -----------------------------------------------------
@@ -379,26 +423,99 @@ class ShareNeutralModel:
         publisher.undeclare()
 
 
-class EnsureCommanding:
-    """The unattended operator's check before live tracking: when the FRI session has dropped out of
-    commanding (on a starved 2-core machine the link quality can dip), re-arm it with robot/cmd/reset
-    and say so as a warning; a fault that reset cannot clear fails the step."""
+class ContactSweep:
+    """control's Sweep, with perception recording only while the probe is on the skin (the robot's
+    `sweep/sweep` phase): frames of the approach and the retract are uncoupled, carry no anatomy, and
+    the U-Net marks a band under the face of such frames as bone (rows 4-6, seen in the demo's MCAP),
+    which compounding would put centimetres above the spine. The sweep's cloud goes where control's
+    Compound step would put it."""
 
-    name, weight, direction = "robot_ready", 0.2, ""
+    weight = 6.0
+
+    def __init__(self, direction: str) -> None:
+        from spinemotion.control.steps import Sweep
+
+        self.inner = Sweep(direction)
+        self.direction, self.name = direction, self.inner.name
 
     def run(self, ctx) -> None:
         from spinemotion.control.protocol import ScanError
-        from spinemotion.msgs import CommandReply, SimpleRequest
+        from spinemotion.control.steps import _call
 
-        if ctx.robot.commanding():
+        if "perception" not in ctx.alive:
+            self.inner.run(ctx)
             return
-        state = ctx.robot.state
-        ctx.warn(f"FRI session left commanding before live tracking (session state "
-                 f"{state.session_state if state else '?'}, quality {state.quality if state else '?'}); "
-                 "re-armed with robot/cmd/reset")
+        recording = {"started": False, "cloud": None, "error": None}
+        done = threading.Event()
+
+        def watch() -> None:
+            while not done.is_set():
+                controller = ctx.robot.state.controller if ctx.robot.state else ""
+                try:
+                    if not recording["started"] and controller == "sweep/sweep":
+                        _call(ctx, "perception", "sweep_start", self.name)
+                        recording["started"] = True
+                    elif recording["started"] and controller != "sweep/sweep" and recording["cloud"] is None:
+                        reply = _call(ctx, "perception", "sweep_stop", self.name, timeout_s=120.0)
+                        recording["cloud"] = reply.reason
+                        return
+                except ScanError as err:
+                    recording["error"] = err
+                    return
+                time.sleep(0.01)
+
+        watcher = threading.Thread(target=watch, name=f"{self.name}-recording", daemon=True)
+        watcher.start()
+        ctx.alive.discard("perception")  # control's Sweep would start recording at the approach
         try:
-            ctx.bus.call("robot", "reset", SimpleRequest(stamp_ns=time.time_ns(), reason="demo: re-arm"),
-                         CommandReply, 20.0)
+            self.inner.run(ctx)
+        finally:
+            ctx.alive.add("perception")
+            deadline = time.monotonic() + 150.0
+            while watcher.is_alive() and recording["started"] and time.monotonic() < deadline:
+                watcher.join(0.2)  # compounding the frames of the line
+            done.set()
+            watcher.join(1.0)
+        if recording["error"] is not None:
+            raise recording["error"]
+        if recording["cloud"] is None:
+            raise ScanError(f"{self.name}: the probe never reached the force-controlled line (no frames)")
+        ctx.results.setdefault(self.direction, {})["cloud"] = recording["cloud"]
+
+
+class CompoundedDuringSweep:
+    """control's Compound step when ContactSweep has compounded already (its cloud is in the results)."""
+
+    weight = 1.0
+
+    def __init__(self, direction: str) -> None:
+        self.direction, self.name = direction, f"compound_{direction}"
+
+    def run(self, ctx) -> None:
+        from spinemotion.control.steps import Compound
+
+        if not ctx.results.get(self.direction, {}).get("cloud"):
+            Compound(self.direction).run(ctx)
+
+
+class EnsureCommanding:
+    """The unattended operator's check before each robot step: when the FRI session has dropped out of
+    commanding, re-arm it with robot/cmd/reset and say so as a warning (see `rearm_robot`)."""
+
+    name, weight, direction = "robot_ready", 0.1, ""
+
+    def __init__(self, before: str) -> None:
+        self.before = before
+
+    def run(self, ctx) -> None:
+        from spinemotion.control.protocol import ScanError
+
+        for _ in range(20):  # a state message in flight: give it a moment before resetting
+            if ctx.robot.commanding():
+                return
+            ctx.control.sleep(0.1)
+        try:
+            ctx.warn(rearm_robot(ctx.bus, f"before {self.before}"))
         except SpinemotionError as err:
             raise ScanError(f"robot/cmd/reset: {err}") from err
         deadline = time.monotonic() + 20.0
@@ -409,13 +526,23 @@ class EnsureCommanding:
 
 
 def demo_steps(config: RigConfig, run: DemoRun, launchers: list, timeout_s: float) -> list:
-    """The default protocol with the neutral model shared before the sweeps and the fusion node
-    started before live tracking."""
+    """The default protocol with the neutral model shared before the sweeps, recording gated on
+    contact, and the fusion node started (and the robot checked) before live tracking."""
     from spinemotion.control.protocol import default_steps
 
-    steps = default_steps(config)
-    return [*steps[:2], ShareNeutralModel(), *steps[2:-2], StartFusionNode(run, launchers, timeout_s),
-            steps[-2], EnsureCommanding(), steps[-1]]
+    steps: list = []
+    for step in default_steps(config):
+        if step.name.startswith("sweep_"):
+            steps += [EnsureCommanding(step.name), ContactSweep(step.direction)]
+        elif step.name.startswith("compound_"):
+            steps.append(CompoundedDuringSweep(step.direction))
+        elif step.name == "live_tracking":
+            steps += [StartFusionNode(run, launchers, timeout_s), EnsureCommanding(step.name), step]
+        else:
+            steps.append(step)
+        if step.name == "load_model":
+            steps.append(ShareNeutralModel())
+    return steps
 
 
 def run_demo(opts: DemoOptions, progress: Progress | None = None,
@@ -438,7 +565,11 @@ def run_demo(opts: DemoOptions, progress: Progress | None = None,
 
     say("cbct", 0.01, "simulating the neutral CBCT and extracting the spine model")
     clock = time.monotonic()
-    model_dir, T_C_O = neutral_cbct(config, out, opts.cbct_spacing_m)
+    cbct_home = out
+    if opts.cbct_cache is not None:
+        phantom_key = f"{Path(config.phantom.anatomy).name}-seed{config.phantom.seed}-{opts.cbct_spacing_m}"
+        cbct_home = Path(opts.cbct_cache).resolve() / phantom_key
+    model_dir, T_C_O = neutral_cbct(config, cbct_home, opts.cbct_spacing_m)
     timings["cbct_and_model_s"] = time.monotonic() - clock
     calib = out / "calibration"
     config.scan.model = model_dir

@@ -15,9 +15,10 @@ def register(groups) -> None:
                                     help="Folder of L*.ply/stl meshes (mm), or procedural."),
         seed: int = typer.Option(0, "--seed", help="Phantom seed."),
         directions: str = typer.Option("", "--directions", help="Comma list (default: the config's)."),
-        tracking_s: float = typer.Option(12.0, "--tracking-s", help="Live-tracking duration, s."),
+        tracking_s: float = typer.Option(20.0, "--tracking-s", help="Live-tracking duration, s."),
         config: Path = typer.Option(None, "--config", help="Base rig config (default: configs/mock.yaml)."),
-        free_ports: bool = typer.Option(False, "--free-ports", help="Own hub and device ports on loopback."),
+        free_ports: bool = typer.Option(True, "--free-ports/--config-ports",
+                                        help="Own free loopback ports (hub, devices), or the config's."),
     ) -> None:
         """Runs the whole protocol on the mock rig through the node graph; writes report.html."""
         import logging
@@ -37,6 +38,8 @@ def register(groups) -> None:
         opts = DemoOptions(out=out, anatomy=anatomy, seed=seed, tracking_duration_s=tracking_s,
                            base_config=config, free_ports=free_ports,
                            directions=[d.strip() for d in directions.split(",") if d.strip()] or None)
+        console.print(f"[bold]spinemotion demo[/] -> {out}; watch it live from another terminal with "
+                      f"[cyan]spinemotion monitor --config {out / 'rig.yaml'}[/]")
         started = time.monotonic()
         columns = (TextColumn("[bold]{task.fields[stage]:>9}"), BarColumn(),
                    TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(),

@@ -1,7 +1,8 @@
 """The issue-9 integration test: a shorter `spinemotion demo` (one direction, a short live-tracking hold,
-a coarser neutral CBCT) through the real node graph — emulators and drivers in their own processes,
-talking over their wire protocols and Zenoh on loopback, on this test's own hub, rig name and device
-ports — scored against the simulator's truth and checked against the fusion issue's goals."""
+the neutral CBCT and its model kept in pytest's cache between runs) through the real node graph —
+emulators and drivers in their own processes, talking over their wire protocols and Zenoh on
+loopback, on this test's own hub, rig name and device ports — scored against the simulator's truth
+and checked against the fusion issue's goals."""
 
 from __future__ import annotations
 
@@ -29,10 +30,11 @@ def test_derived_config_uses_its_own_loopback_endpoints(tmp_path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory):
+def demo(tmp_path_factory, request):
     out = tmp_path_factory.mktemp("demo")
-    options = DemoOptions(out=out, directions=["left_lateral"], tracking_duration_s=8.0, free_ports=True,
-                          rig=f"demotest{os.getpid()}", cbct_spacing_m=1.0e-3, hand_eye_poses=6)
+    options = DemoOptions(out=out, directions=["left_lateral"], tracking_duration_s=15.0, free_ports=True,
+                          rig=f"demotest{os.getpid()}", hand_eye_poses=6,
+                          cbct_cache=Path(request.config.cache.mkdir("demo-cbct")))
     return run_demo(options)
 
 
