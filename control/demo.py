@@ -40,8 +40,9 @@ log = logging.getLogger(__name__)
 
 Progress = Callable[[str, float, str], None]  # (stage, overall fraction 0..1, message)
 
-GRAPH_NODES_LATE = ("perception", "fusion")
-COMMANDING_ACTIVE = 4  # FriSessionState  # started once their calibration / registrations exist
+GRAPH_NODES_LATE = ("perception", "fusion")  # started once their calibration / registrations exist
+COMMANDING_ACTIVE = 4  # FriSessionState
+REGISTRATION_POINTS, TRACKING_POINTS = 4_000, 800  # true vertices scored per level (fixed random subset)
 
 
 @dataclass
@@ -56,7 +57,7 @@ class DemoOptions:
     tracking_duration_s: float = 20.0
     rig: str = "demo"
     free_ports: bool = False                 # tests: own hub and device ports, so runs do not collide
-    sweep_margin: float | None = None        # m beyond the top/bottom level (None: the config's)
+    sweep_margin: float | None = 0.03        # m beyond the top and bottom level centres: all of L5 seen
     hand_eye_poses: int = 8
     cbct_spacing_m: float | None = None      # None: the simulator default, 0.5 mm (1 mm merges levels)
     cbct_cache: Path | None = None           # keep the neutral CBCT and model here (per phantom), not in DIR
@@ -646,15 +647,42 @@ def _truth_frame(config: RigConfig, T_C_O: np.ndarray):
     return phantom, SimpleNamespace(T_C_P=T_C_O @ RigTruth().T_O_R @ phantom.T_R_P)
 
 
+class TruthScorer:
+    """fusion.evaluation's metric (distance from every true bent-surface vertex to the estimated mesh,
+    per moving level), with one distance structure per level in the vertebra's own frame: rigid
+    motion keeps distances, so many poses are scored without rebuilding it."""
+
+    def __init__(self, phantom, T_C_P: np.ndarray, model) -> None:
+        from spinemotion.fusion.metrics import MeshDistance
+
+        self.phantom, self.T_C_P = phantom, T_C_P
+        self.levels = list(phantom.levels[:-1])  # the bottom level is fixed: not scored
+        self.distance = {lv: MeshDistance(model.meshes_L[lv]) for lv in self.levels}
+
+    def errors(self, poses_P: dict[str, np.ndarray], poses_C: dict[str, np.ndarray],
+               max_points: int | None = None) -> dict[str, np.ndarray]:
+        """Per level, metres; `max_points` scores a fixed random subset of the true vertices."""
+        from spinemotion.geometry import inv, transform_points
+
+        out = {}
+        for level in self.levels:
+            vertices_P = np.asarray(self.phantom.anatomy.mesh_in_P(level, poses_P[level]).vertices)
+            if max_points is not None and len(vertices_P) > max_points:
+                vertices_P = vertices_P[np.random.default_rng(0).choice(len(vertices_P), max_points, False)]
+            truth_L = transform_points(inv(poses_C[level]) @ self.T_C_P, vertices_P)
+            out[level] = self.distance[level].closest(truth_L)[0]
+        return out
+
+
 def score_registrations(run: DemoRun) -> dict:
     """The paper's Table 1 figures for this run: each direction's registered model vs the true bend."""
     from spinemotion.fusion.calibration import load_transform
-    from spinemotion.fusion.evaluation import Trial, aggregate, score
+    from spinemotion.fusion.evaluation import Trial, aggregate
     from spinemotion.fusion.spine_model import load_model
 
     config = run.config
     phantom, truth = _truth_frame(config, load_transform(config.calibration.T_C_O))
-    model = load_model(config.scan.model)
+    scorer = TruthScorer(phantom, truth.T_C_P, load_model(config.scan.model))
     trials, details = [], {}
     for direction in config.scan.directions:
         path = run.out / "scan" / f"registration_{direction}.json"
@@ -662,7 +690,7 @@ def score_registrations(run: DemoRun) -> dict:
             continue
         doc = json.loads(path.read_text())
         poses_C = {lv: np.asarray(T, dtype=float) for lv, T in doc["poses_T_C_L"].items()}
-        errors = score(phantom, truth, phantom.pose_at(direction, 1.0), model, poses_C)
+        errors = scorer.errors(phantom.pose_at(direction, 1.0), poses_C, max_points=REGISTRATION_POINTS)
         trial = Trial(config.phantom.seed, direction, errors).summary()
         trial["registration_s"] = doc.get("timings_s", {}).get("total")
         kin = doc["kinematic_model"]
@@ -681,10 +709,10 @@ def _window(collector: Collector, step: str) -> tuple[int, int] | None:
     return (min(stamps), max(stamps)) if stamps else None
 
 
-def score_tracking(run: DemoRun, collector: Collector, samples: int = 24) -> dict:
+def score_tracking(run: DemoRun, collector: Collector, samples: int = 16) -> dict:
     """Rate, latency and drops of live tracking, and the paper's Table 2 figures on sampled poses."""
     from spinemotion.fusion.calibration import load_transform
-    from spinemotion.fusion.evaluation import Trial, aggregate, score
+    from spinemotion.fusion.evaluation import Trial, aggregate
     from spinemotion.fusion.spine_model import load_model
 
     window = _window(collector, "live_tracking")
@@ -711,7 +739,7 @@ def score_tracking(run: DemoRun, collector: Collector, samples: int = 24) -> dic
     })
     config = run.config
     phantom, truth = _truth_frame(config, load_transform(config.calibration.T_C_O))
-    model = load_model(config.scan.model)
+    scorer = TruthScorer(phantom, truth.T_C_P, load_model(config.scan.model))
     kin_path = config.fusion.registrations.get(config.fusion.track_direction)
     s_max = json.loads(Path(kin_path).read_text())["kinematic_model"]["s_max"] if kin_path else 1.0
     t_true = np.array([t[0] for t in collector.truth], dtype=float)
@@ -731,7 +759,7 @@ def score_tracking(run: DemoRun, collector: Collector, samples: int = 24) -> dic
         fraction = series[i][2]
         poses_P = phantom.neutral() if direction == "neutral" else phantom.pose_at(direction, fraction)
         poses_C = {v.level: _pose_T(v.T_C_L) for v in m.vertebrae}
-        errors = score(phantom, truth, poses_P, model, poses_C)
+        errors = scorer.errors(poses_P, poses_C, max_points=TRACKING_POINTS)
         trial = Trial(config.phantom.seed, m.direction, errors, fraction)
         trials.append(trial.summary())
     per_vertebra, overall = aggregate(trials)

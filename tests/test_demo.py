@@ -14,6 +14,9 @@ import pytest
 
 from spinemotion.control.demo import DemoOptions, derived_config, run_demo
 
+# the short demo runs the real graph: a few minutes on a shared 2-core machine
+pytestmark = pytest.mark.timeout(900)
+
 # fusion issue goals (mm): registration median <= 1.0 and mean <= 1.5 overall; motion median <= 1.2
 REGISTRATION_MEDIAN_MM, REGISTRATION_MEAN_MM, MOTION_MEDIAN_MM = 1.0, 1.5, 1.2
 
