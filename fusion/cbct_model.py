@@ -46,38 +46,99 @@ class CbctModelParams(BaseModel):
 
 
 def read_volume(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """(voxel data, affine from voxel index to RAS millimetres) of a NIfTI, NRRD or DICOM volume."""
+    """(voxel data, affine from voxel index to RAS millimetres) of a NIfTI, NRRD or DICOM volume.
+
+    The file's own length unit (NIfTI xyzt_units, NRRD space units) is converted to mm; ConfigError
+    for a volume that is not 3D, too large, non-finite, or whose voxel size is no CBCT's in mm.
+    """
     path = Path(path)
     name = path.name.lower()
     if not path.exists():
         raise ConfigError(f"volume {path} does not exist")
     if path.is_dir():
-        return _read_dicom(path)
+        return _checked(path, *_read_dicom(path))
     if name.endswith((".nii", ".nii.gz")):
-        import nibabel as nib
-
-        try:
-            image = nib.load(str(path))
-            return np.asanyarray(image.dataobj), np.asarray(image.affine, dtype=float)
-        except Exception as err:  # nibabel raises its own ImageFileError, OSError, ValueError ...
-            raise ConfigError(f"{path}: cannot read NIfTI: {err}") from err
+        return _checked(path, *_read_nifti(path))
     if name.endswith((".nrrd", ".nhdr")):
-        return _read_nrrd(path)
+        return _checked(path, *_read_nrrd(path))
     raise ConfigError(
         f"{path}: unknown volume format (expected .nii, .nii.gz, .nrrd, .nhdr or a DICOM folder)"
     )
+
+
+MAX_VOXELS = 1 << 29            # 512^3 is a large CBCT; 8x that is no volume this pipeline reads
+VOXEL_MM_RANGE = (0.01, 20.0)   # CBCT voxels are 0.1-2 mm; outside this the length unit is wrong
+_MM_PER_UNIT = {"mm": 1.0, "millimeter": 1.0, "millimeters": 1.0, "millimetre": 1.0, "m": 1e3, "meter": 1e3,
+                "meters": 1e3, "metre": 1e3, "um": 1e-3, "micron": 1e-3, "microns": 1e-3, "unknown": 1.0}
+
+
+def _check_size(path: Path, shape: tuple[int, ...]) -> None:
+    if len(shape) != 3 and not (len(shape) == 4 and shape[3] == 1):
+        raise ConfigError(f"{path}: volume of shape {tuple(shape)} is not 3D")
+    if not 0 < int(np.prod(shape, dtype=np.int64)) <= MAX_VOXELS:
+        raise ConfigError(f"{path}: volume of shape {tuple(shape)} has no voxels or more than {MAX_VOXELS}")
+
+
+def _checked(path: Path, data: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The volume as read, once it is 3D, finite and in mm (a NaN voxel or a metre affine would
+    otherwise pass silently into the segmentation)."""
+    if data.ndim == 4 and data.shape[3] == 1:
+        data = data[..., 0]
+    _check_size(path, data.shape)
+    if not np.issubdtype(data.dtype, np.integer) and not np.issubdtype(data.dtype, np.floating):
+        raise ConfigError(f"{path}: voxels of type {data.dtype} are not intensities")
+    if np.issubdtype(data.dtype, np.floating) and not np.isfinite(data).all():
+        raise ConfigError(f"{path}: volume has {int((~np.isfinite(data)).sum())} non-finite voxels")
+    if affine.shape != (4, 4) or not np.isfinite(affine).all() or abs(np.linalg.det(affine[:3, :3])) == 0:
+        raise ConfigError(f"{path}: voxel-to-world affine is not finite and invertible: {affine.tolist()}")
+    spacing_mm = np.linalg.norm(affine[:3, :3], axis=0)
+    low, high = VOXEL_MM_RANGE
+    if not np.all((spacing_mm >= low) & (spacing_mm <= high)):
+        raise ConfigError(f"{path}: voxel spacing {spacing_mm.round(6).tolist()} mm is outside "
+                          f"{low}-{high} mm (metres, or no length unit in the file?)")
+    return data, affine
+
+
+def _read_nifti(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    import nibabel as nib
+
+    try:
+        image = nib.load(str(path))
+        _check_size(path, image.shape)
+        unit = image.header.get_xyzt_units()[0]
+        if unit not in _MM_PER_UNIT:
+            raise ConfigError(f"{path}: NIfTI length unit {unit!r} is not one of {sorted(_MM_PER_UNIT)}")
+        affine = np.asarray(image.affine, dtype=float)
+        affine[:3] *= _MM_PER_UNIT[unit]
+        return np.asanyarray(image.dataobj), affine
+    except ConfigError:
+        raise
+    except Exception as err:  # nibabel raises its own ImageFileError, OSError, ValueError ...
+        raise ConfigError(f"{path}: cannot read NIfTI: {err}") from err
 
 
 def _read_nrrd(path: Path) -> tuple[np.ndarray, np.ndarray]:
     import nrrd
 
     try:
+        header = nrrd.read_header(str(path))
+        _check_size(path, tuple(int(n) for n in header["sizes"]))
         data, header = nrrd.read(str(path))
         directions = np.asarray(header["space directions"], dtype=float)
         origin = np.asarray(header["space origin"], dtype=float)
         space = str(header.get("space", "right-anterior-superior")).lower()
+        units = [str(u).lower() for u in header.get("space units", ["mm"] * 3)]
+    except ConfigError:
+        raise
     except Exception as err:  # pynrrd raises NRRDError, KeyError, ValueError
         raise ConfigError(f"{path}: cannot read NRRD with space directions and origin: {err}") from err
+    if directions.shape != (3, 3) or origin.shape != (3,):
+        raise ConfigError(f"{path}: NRRD space directions {directions.shape} and origin {origin.shape} "
+                          "are not those of a 3D volume")
+    if len(units) != 3 or len({_MM_PER_UNIT.get(u) for u in units}) != 1 or units[0] not in _MM_PER_UNIT:
+        raise ConfigError(f"{path}: NRRD space units {units} are not one length unit "
+                          f"of {sorted(_MM_PER_UNIT)}")
+    directions, origin = directions * _MM_PER_UNIT[units[0]], origin * _MM_PER_UNIT[units[0]]
     aliases = {
         "ras": "right-anterior-superior",
         "lps": "left-posterior-superior",
