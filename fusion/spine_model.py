@@ -18,7 +18,7 @@ import numpy as np
 import trimesh
 
 from spinemotion.errors import ConfigError
-from spinemotion.geometry import inv, make_T, transform_points, transform_vectors
+from spinemotion.geometry import inv, is_rigid, make_T, transform_points, transform_vectors
 
 MESH_SUFFIXES = (".ply", ".stl", ".obj")
 _LEVEL = re.compile(r"^([CTLS])(\d{1,2})$", re.IGNORECASE)
@@ -203,6 +203,8 @@ def read_mesh_mm(path: Path) -> trimesh.Trimesh:
         raise ConfigError(f"{path}: cannot read mesh: {err}") from err
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) < 4:
         raise ConfigError(f"{path}: no triangle mesh in the file")
+    if mesh.vertices.ndim != 2 or mesh.vertices.shape[1] != 3 or not np.isfinite(mesh.vertices).all():
+        raise ConfigError(f"{path}: vertices are not finite 3D points")
     extent_mm = float(np.max(mesh.extents))
     if not 5.0 <= extent_mm <= 500.0:
         raise ConfigError(f"{path}: extent {extent_mm:g} is not a vertebra in millimetres (expected 5-500)")
@@ -236,8 +238,11 @@ def load_model(folder: str | Path, anterior_hint: tuple[float, float, float] = (
             np.asarray(doc["axes"]["superior"], float), np.asarray(doc["axes"]["anterior"], float)
         )
         T_C_L0 = {level: np.asarray(doc["vertebrae"][level]["T_C_L"], dtype=float) for level in meshes}
-    except (KeyError, TypeError, ValueError) as err:
+    except (KeyError, TypeError, ValueError, OverflowError, RecursionError) as err:
         raise ConfigError(f"{frames_path}: malformed frames file: {err!r}") from err
+    for level, T in T_C_L0.items():
+        if not is_rigid(T, tol=1e-5) or np.linalg.norm(T[:3, 3]) > 10.0:  # metres: a body is < 10 m
+            raise ConfigError(f"{frames_path}: T_C_L of {level} is not a rigid 4x4 transform in metres")
     levels = tuple(sorted(meshes, key=level_key))
     meshes_L = {}
     for level in levels:

@@ -161,6 +161,8 @@ def _read_mesh_mm(path: Path) -> trimesh.Trimesh:
         raise ConfigError(f"{path}: cannot read mesh: {err}") from err
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) < 4:
         raise ConfigError(f"{path}: no triangle mesh in the file")
+    if mesh.vertices.ndim != 2 or mesh.vertices.shape[1] != 3 or not np.isfinite(mesh.vertices).all():
+        raise ConfigError(f"{path}: vertices are not finite 3D points")
     if not mesh.is_watertight:
         trimesh.repair.fill_holes(mesh)
         if not mesh.is_watertight:
