@@ -304,6 +304,8 @@ class CommandDecoder:
             wrench = np.array(data_.cartesianWrenchFeedForward.element, dtype=float)
             if wrench.shape != (6,):
                 raise ProtocolError(f"FRI cartesianWrenchFeedForward: {wrench.size} values, expected 6")
+            if not np.all(np.isfinite(wrench)):
+                raise ProtocolError("FRI cartesianWrenchFeedForward: non-finite value")
             out.wrench = wrench
         return out
 

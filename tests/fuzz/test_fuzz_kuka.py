@@ -179,3 +179,10 @@ def test_regression_sunrise_force_reply_without_force(scripted_app: _ScriptedApp
     with SunriseChannel("127.0.0.1", scripted_app.port, timeout_s=0.5) as channel, \
             pytest.raises(ProtocolError, match="force reply lacks 'force'"):
         channel.external_wrench()
+
+
+def test_regression_fri_command_with_non_finite_wrench() -> None:
+    """Bug (found by atheris): the controller side checked joint values for NaN/inf, not the wrench."""
+    data = fri.CommandEncoder().encode(1, 1, np.zeros(7), wrench=np.array([0, 0, 0, 0, np.inf, 0.0]))
+    with pytest.raises(ProtocolError, match="cartesianWrenchFeedForward: non-finite"):
+        fri.CommandDecoder().decode(data)
