@@ -30,6 +30,7 @@ LAYER_COMMANDS = [
     "spinemotion.control.demo_cli",
     "spinemotion.perception.cli",
     "spinemotion.fusion.cli",
+    "spinemotion.fuzzing",
 ]
 
 
