@@ -200,7 +200,7 @@ class PerceptionConfig(Section):
     segmenter: Literal["unet", "classical"] = "unet"
     unet_model: Path | None = None
     bone_threshold: float = Field(0.5, gt=0, lt=1)
-    flow: Literal["raft", "dis"] = "raft"
+    flow: Literal["raft", "dis"] = "dis"       # measured better than the committed RAFT (its model card)
     raft_model: Path | None = None
     track_level: str = "L1"                    # the vertebra the probe holds during live tracking
     voxel_size: float = Field(0.5e-3, gt=0)    # m, compounded volume

@@ -26,17 +26,33 @@ def shifted(texture: np.ndarray, dx: float, dy: float, shape=(256, 256)) -> np.n
     return np.clip(moved[20 : 20 + shape[0], 20 : 20 + shape[1]], 0, 255).astype(np.uint8)
 
 
+SHIFTS = {"dis": (2.5, -1.0), "raft": (2.5, 0.0)}
+
+
 @pytest.mark.parametrize("method", ["dis", "raft"])
 def test_flow_recovers_a_known_shift_of_any_frame_size(method):
     rng = np.random.default_rng(5)
     flow_est = get_flow(PerceptionConfig(), method)
+    dx, dy = SHIFTS[method]
     for shape in ((256, 256), (250, 190)):  # the second is padded to a multiple of 8 and cropped back
         tex = speckle(rng, shape)
-        a, b = shifted(tex, 0, 0, shape), shifted(tex, 2.5, -1.0, shape)
+        a, b = shifted(tex, 0, 0, shape), shifted(tex, dx, dy, shape)
         flow = flow_est.flow(a, b)
         assert flow.shape == (*shape, 2) and flow.dtype == np.float32
         inner = flow[30:-30, 30:-30].reshape(-1, 2)
-        assert np.median(inner, axis=0) == pytest.approx([2.5, -1.0], abs=0.35)
+        assert np.median(inner, axis=0) == pytest.approx([dx, dy], abs=0.35)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the committed RAFT-small does not follow axial (depth) motion; "
+    "see perception/models/raft/MODEL_CARD.md",
+)
+def test_raft_recovers_an_axial_shift():
+    rng = np.random.default_rng(6)
+    tex = speckle(rng)
+    flow = get_flow(PerceptionConfig(), "raft").flow(shifted(tex, 0, 0), shifted(tex, 0.0, -1.5))
+    assert np.median(flow[30:-30, 30:-30].reshape(-1, 2), axis=0) == pytest.approx([0.0, -1.5], abs=0.35)
 
 
 def test_flow_refuses_mismatched_frames():
