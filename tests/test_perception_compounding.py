@@ -34,9 +34,12 @@ def sweep_masks(n: int, shape=(40, 30), row: int = 20) -> np.ndarray:
 
 def test_points_land_where_the_chain_puts_them_with_interpolation_and_latency():
     rng = np.random.default_rng(3)
-    chain = CalibrationChain(T_C_O=from_rotvec(rng.normal(0, 0.3, 3), [0.1, 0.2, 0.3]),
-                             T_O_R=from_rotvec(rng.normal(0, 0.3, 3), [-0.5, 0.1, 0.0]),
-                             T_F_U=from_rotvec(rng.normal(0, 0.3, 3), [0.0, 0.01, 0.15]), latency_s=0.004)
+    chain = CalibrationChain(
+        T_C_O=from_rotvec(rng.normal(0, 0.3, 3), [0.1, 0.2, 0.3]),
+        T_O_R=from_rotvec(rng.normal(0, 0.3, 3), [-0.5, 0.1, 0.0]),
+        T_F_U=from_rotvec(rng.normal(0, 0.3, 3), [0.0, 0.01, 0.15]),
+        latency_s=0.004,
+    )
     flange = PoseBuffer()
     for i in range(11):  # the flange slides 1 cm/s along x and turns slowly: 10 Hz robot samples
         flange.add(i * 100_000_000, from_rotvec([0, 0, 0.05 * i], [0.5 + 0.001 * i, 0.0, 0.3]))
@@ -123,7 +126,7 @@ def test_volume_too_large_is_refused_with_the_size():
 
 def test_a_thick_band_gives_one_surface_point_per_scan_line():
     masks = np.zeros((2, 30, 20), np.uint8)
-    masks[:, 10:14, 3:17] = 1      # a 4-row band: the top row is the bone surface the beam met
+    masks[:, 10:14, 3:17] = 1  # a 4-row band: the top row is the bone surface the beam met
     poses = np.tile(np.eye(4), (2, 1, 1))
     surface = compound(None, masks, poses, (1e-3, 1e-3), outlier_std=None)
     assert len(surface) == 2 * 14 and np.allclose(surface.points_m[:, 1], 10e-3)

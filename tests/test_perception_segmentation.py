@@ -56,8 +56,9 @@ def test_classical_sees_nothing_in_plain_speckle():
     assert ClassicalSegmenter().segment(image, SPACING).mask.sum() < 30
 
 
-@pytest.mark.parametrize("bad", [np.zeros((10,), np.uint8), np.zeros((64, 64), np.float32),
-                                 np.zeros((64, 64, 3), np.uint8)])
+@pytest.mark.parametrize(
+    "bad", [np.zeros((10,), np.uint8), np.zeros((64, 64), np.float32), np.zeros((64, 64, 3), np.uint8)]
+)
 def test_bad_frames_raise_a_protocol_error(bad):
     for method in ("classical", "unet"):
         with pytest.raises(ProtocolError, match="frame"):
@@ -96,6 +97,6 @@ def test_vertebra_labels_follow_the_model_levels_through_the_pose():
     T_C_U = make_T(t=[-0.01, -0.002, 0.03])  # image x along C x, depth along C y, at the upper level
     labels = labeller.label_mask(mask, T_C_U, spacing)
     assert set(np.unique(labels[mask])) == {1}
-    T_far = make_T(t=[-0.01, 0.05, 0.03])   # 5 cm away from every vertebra: unassigned
+    T_far = make_T(t=[-0.01, 0.05, 0.03])  # 5 cm away from every vertebra: unassigned
     assert set(np.unique(labeller.label_mask(mask, T_far, spacing)[mask])) == {UNASSIGNED}
     assert set(np.unique(unlabelled(mask)[mask])) == {UNASSIGNED}
