@@ -31,7 +31,7 @@ from pathlib import Path
 
 from spinemotion.errors import SpinemotionError
 
-MAX_RIG_DISTANCE_M = 10.0   # no two frames of a rig are farther apart: a larger value is in mm
+MAX_RIG_DISTANCE_M = 10.0   # no coordinate of a rig frame is farther out: a larger value is in mm
 MIN_VOXEL_MM, MAX_VOXEL_MM = 0.01, 20.0
 
 
@@ -67,7 +67,8 @@ def rigid_in_metres(T: object, what: str) -> None:
 
     T = np.asarray(T, dtype=float)
     check(T.shape == (4, 4) and is_rigid(T, tol=1e-3), f"{what} is not a rigid 4x4 transform")
-    check(float(np.linalg.norm(T[:3, 3])) <= MAX_RIG_DISTANCE_M, f"{what} translation is not in metres")
+    # per axis, as the devices bound them (NDI TX: sign + 6 digits of 0.01 mm, under 10 m per axis)
+    check(float(np.abs(T[:3, 3]).max()) <= MAX_RIG_DISTANCE_M, f"{what} translation is not in metres")
 
 
 # -- FRI (UDP datagrams from the KUKA controller; commands, on the emulator side) ------------------
