@@ -506,16 +506,31 @@ def _igtl_seeds() -> list[bytes]:
     return out
 
 
+def _fill(msg: object, depth: int = 0) -> object:
+    """Every field of a protobuf message set (nested ones to depth 3), so the seeds carry each tag."""
+    from google.protobuf.descriptor import FieldDescriptor as F
+
+    for f in msg.DESCRIPTOR.fields:
+        if f.type == F.TYPE_MESSAGE:
+            if depth < 3 and not f.message_type.GetOptions().map_entry:
+                _fill(getattr(msg, f.name).add() if f.is_repeated else getattr(msg, f.name), depth + 1)
+            continue
+        value = {F.TYPE_STRING: "L1", F.TYPE_BYTES: b"\x01\x02", F.TYPE_BOOL: True,
+                 F.TYPE_DOUBLE: 0.25, F.TYPE_FLOAT: 0.5}.get(f.type, 1)
+        if f.enum_type is not None:
+            value = f.enum_type.values[-1].number
+        if f.is_repeated:
+            getattr(msg, f.name).extend([value, value])
+        else:
+            setattr(msg, f.name, value)
+    return msg
+
+
 def _bus_seeds() -> list[bytes]:
     from spinemotion.msgs import MESSAGE_TYPES
 
-    out = []
-    for i, name in enumerate(sorted(MESSAGE_TYPES)):
-        msg = MESSAGE_TYPES[name]()
-        if "stamp_ns" in msg.DESCRIPTOR.fields_by_name:
-            msg.stamp_ns = 1_700_000_000_000_000_000
-        out.append(bytes([i]) + msg.SerializeToString())
-    return out
+    return [bytes([i]) + _fill(MESSAGE_TYPES[name]()).SerializeToString()
+            for i, name in enumerate(sorted(MESSAGE_TYPES))]
 
 
 def _config_seeds() -> list[bytes]:
@@ -607,9 +622,11 @@ def run_atheris(name: str, seconds: float, out_dir: Path, timeout_per_case_s: in
 def _child(name: str, argv: list[str]) -> None:
     """The atheris process of one harness (libFuzzer parses argv and exits at the end)."""
     import importlib
+    import logging
 
     import atheris
 
+    logging.disable(logging.CRITICAL)  # drivers log each dropped input; millions would fill the log
     harness = HARNESSES[name]
     with atheris.instrument_imports(include=list(harness.instrument)):
         for module in _modules_of(name):

@@ -42,6 +42,7 @@ def test_mesh_mutated_files(data: bytes) -> None:
     run("mesh", data)
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")  # trimesh's float32 cast
 @fuzz_settings(150)
 @given(st.lists(st.lists(nasty_floats(), min_size=3, max_size=3), min_size=0, max_size=6),
        st.lists(st.lists(st.integers(-2, 8), min_size=3, max_size=3), min_size=0, max_size=6))
