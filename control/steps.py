@@ -53,10 +53,13 @@ class CalibrationCheck:
     def run(self, ctx: ScanContext) -> None:
         from spinemotion.fusion.calibration import CalibrationChain
 
+        deadline = time.monotonic() + 30.0  # a rig that was just started may still be coming up
         ctx.alive = ctx.bus.alive_nodes(timeout_s=1.0)  # type: ignore[attr-defined]
-        if "robot" not in ctx.alive:
-            raise ScanError("the robot node is not running (start the rig with `spinemotion up`)")
-        deadline = time.monotonic() + 30.0
+        while "robot" not in ctx.alive:
+            if time.monotonic() > deadline:
+                raise ScanError("the robot node is not running (start the rig with `spinemotion up`)")
+            ctx.control.sleep(0.2)
+            ctx.alive = ctx.bus.alive_nodes(timeout_s=1.0)  # type: ignore[attr-defined]
         while not ctx.robot.commanding():
             if time.monotonic() > deadline:
                 state = ctx.robot.state
