@@ -172,7 +172,8 @@ def tracker(data: bytes) -> None:
         text = expect(lambda: ndi.decode_reply(raw, "PHSR"))
         entries = None if text is None else expect(lambda: ndi.parse_phsr(text))
         for handle, status in entries or []:
-            check(len(handle) == 2 and 0 <= status <= 0xFFF, f"PHSR entry {handle!r} {status}")
+            check(re.fullmatch(r"[0-9A-Fa-f]{2}", handle) is not None and 0 <= status <= 0xFFF,
+                  f"PHSR entry {handle!r} {status}")
         return
     else:
         expect(lambda: ndi.decode_command(raw))

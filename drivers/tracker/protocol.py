@@ -205,10 +205,9 @@ def decode_reply(raw: bytes, command: str = "?") -> str:
     if len(body) < 4:
         raise ProtocolError(f"reply to {command!r} too short for a CRC: {body!r}")
     text_bytes, crc_text = body[:-4], body[-4:]
-    try:
-        crc_value = int(crc_text, 16)
-    except ValueError:
-        raise ProtocolError(f"reply to {command!r} has a non-hex CRC {crc_text!r}") from None
+    if not _is_hex(crc_text.decode("ascii", "replace")):
+        raise ProtocolError(f"reply to {command!r} has a non-hex CRC {crc_text!r}")
+    crc_value = int(crc_text, 16)
     if crc_value != crc16(text_bytes):
         raise ProtocolError(
             f"reply to {command!r}: bad CRC {crc_text.decode('ascii', 'replace')} "
@@ -245,15 +244,17 @@ def parse_comm_params(params: str) -> int:
 
 
 def parse_phsr(text: str) -> list[tuple[str, int]]:
-    """PHSR reply -> [(handle, 3-hex status)]."""
-    try:
-        count = int(text[:2], 16)
-        entries = [(text[2 + 5 * i: 4 + 5 * i], int(text[4 + 5 * i: 7 + 5 * i], 16)) for i in range(count)]
-    except ValueError as err:
-        raise ProtocolError(f"PHSR reply {text!r} is malformed") from err
+    """PHSR reply -> [(handle, 3-hex status)]; every field hex digits only (int() would also take
+    signs, spaces and underscores, and turn `+0-01` into a handle "+0" of status -1)."""
+    if len(text) < 2 or not _is_hex(text[:2]):
+        raise ProtocolError(f"PHSR reply {text[:40]!r} has no handle count")
+    count = int(text[:2], 16)
     if len(text) < 2 + 5 * count:
         raise ProtocolError(f"PHSR reply {text!r} shorter than its {count} handles")
-    return entries
+    entries = [(text[2 + 5 * i: 4 + 5 * i], text[4 + 5 * i: 7 + 5 * i]) for i in range(count)]
+    if not all(_is_hex(handle) and _is_hex(status) for handle, status in entries):
+        raise ProtocolError(f"PHSR reply {text!r} is malformed: handles and statuses must be hex")
+    return [(handle, int(status, 16)) for handle, status in entries]
 
 
 def encode_phsr(entries: list[tuple[str, int]]) -> str:
@@ -319,10 +320,9 @@ def parse_tx(text: str) -> TrackingReply:
     lines = text.split("\n")
     if not lines[0] or len(lines[0]) < 2:
         raise ProtocolError(f"TX reply {text[:40]!r} has no handle count")
-    try:
-        count = int(lines[0][:2], 16)
-    except ValueError as err:
-        raise ProtocolError(f"TX reply {text[:40]!r}: bad handle count") from err
+    if not _is_hex(lines[0][:2]):
+        raise ProtocolError(f"TX reply {text[:40]!r}: bad handle count")
+    count = int(lines[0][:2], 16)
     records = [lines[0][2:], *lines[1:]]
     if count == 0:
         records = [lines[0][2:]]

@@ -96,3 +96,15 @@ def test_regression_tx_negative_rms_error_is_refused() -> None:
     record = "01+10000+00000+00000+00000+001000-002000+150000-00050" + f"{0x31:08X}{5:08X}"
     with pytest.raises(ProtocolError, match="RMS error"):
         ndi.parse_tx(f"01{record}\n0000")
+
+
+def test_regression_phsr_and_tx_fields_must_be_hex() -> None:
+    """Bug (found by atheris): int(x, 16) takes signs and spaces, so the PHSR reply `01+0-01`
+    gave a handle "+0" with status -1, and a TX count "+1" passed as 1."""
+    with pytest.raises(ProtocolError, match=r"PHSR reply .* hex"):
+        ndi.parse_phsr("01+0-01")
+    with pytest.raises(ProtocolError, match="bad handle count"):
+        ndi.parse_tx("+101DISABLED\n0000")
+    with pytest.raises(ProtocolError, match="non-hex CRC"):
+        ndi.decode_reply(b"OKAY A96\r")
+    assert ndi.parse_phsr("0201031020A1") == [("01", 0x031), ("02", 0x0A1)]
