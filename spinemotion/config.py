@@ -323,9 +323,13 @@ def _resolve_paths(config: RigConfig, base: Path) -> None:
 def _describe(err: ValidationError, path: Path, text: str) -> str:
     lines = [f"{path}: invalid config ({err.error_count()} problem(s)):"]
     problems = err.errors()
+    try:
+        root = yaml.compose(text, Loader=yaml.SafeLoader)  # once: composing is the slow part
+    except yaml.YAMLError:
+        root = None
     for problem in problems[:MAX_PROBLEMS]:
         loc = [str(p) for p in problem["loc"]]
-        line = _line_of(text, problem["loc"])
+        line = _line_of(root, problem["loc"])
         where = f"{path}:{line}" if line else str(path)
         got = problem.get("input")
         got_text = "" if problem["type"] == "missing" else f" (got {_short(got)})"
@@ -336,12 +340,8 @@ def _describe(err: ValidationError, path: Path, text: str) -> str:
     return "\n".join(lines)
 
 
-def _line_of(text: str, loc: tuple[Any, ...]) -> int | None:
-    """The 1-based line of a field in the YAML text, or of its nearest existing parent."""
-    try:
-        node = yaml.compose(text)
-    except yaml.YAMLError:
-        return None
+def _line_of(node: yaml.Node | None, loc: tuple[Any, ...]) -> int | None:
+    """The 1-based line of a field in the composed YAML, or of its nearest existing parent."""
     best = None
     for key in loc:
         if isinstance(node, yaml.MappingNode):
