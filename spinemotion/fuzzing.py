@@ -132,7 +132,8 @@ def _tracking_reply(reply: object) -> None:
 
     check(0 <= reply.system_status <= 0xFFFF, "NDI system status")
     for tool in reply.tools:
-        check(re.fullmatch(r"[0-9A-F]{2}", tool.handle) is not None, f"NDI handle {tool.handle!r}")
+        # the handle as sent (NDI sends upper case; a lower-case one then fails the driver's mapping)
+        check(re.fullmatch(r"[0-9A-Fa-f]{2}", tool.handle) is not None, f"NDI handle {tool.handle!r}")
         check(tool.state in ToolState.__members__.values(), f"NDI tool state {tool.state}")
         check(0 <= tool.port_status <= 0xFFFFFFFF and 0 <= tool.frame_number <= 0xFFFFFFFF, "NDI counters")
         if tool.T_O_T is not None:
@@ -355,7 +356,7 @@ def mesh(data: bytes) -> None:
     import numpy as np
 
     from spinemotion.fusion.spine_model import read_mesh_mm
-    from spinemotion.mock_hw.phantom.anatomy import _read_mesh_mm
+    from spinemotion.mock_hw.phantom.anatomy import _read_mesh_mm  # the anatomy folders' reader (dev tool)
 
     suffix = MESH_SUFFIXES[data[0] % len(MESH_SUFFIXES)] if data else ".ply"
     path = _write(f"L1{suffix}", data[1:])
