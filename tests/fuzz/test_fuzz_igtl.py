@@ -168,7 +168,11 @@ def test_grabber_over_tcp(grabber_and_server: tuple[IgtlGrabber, _ScriptedIgtlSe
     server.send(packed + sentinel)
     deadline = time.monotonic() + 5.0
     while time.monotonic() < deadline:
-        frame = grabber.read(timeout_s=2.0)
+        try:
+            frame = grabber.read(timeout_s=2.0)
+        except ProtocolError as err:  # decoded, but no usable image (to_gray8): counted, the stream goes on
+            assert str(err) and grabber.counters.bad_frames > bad
+            continue
         assert frame.image.dtype == np.uint8 and frame.image.ndim == 2
         assert all(np.isfinite(frame.spacing)) and min(frame.spacing) > 0
         if frame.image.shape == (4, 5) and frame.image[0, 0] == 42:
