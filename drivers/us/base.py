@@ -9,7 +9,9 @@ and reconnects after `max_failures` failed grabs in a row.
 from __future__ import annotations
 
 import logging
+import threading
 from abc import abstractmethod
+from collections import deque
 from dataclasses import dataclass
 
 import cv2
@@ -30,6 +32,45 @@ class RawFrame:
     device_stamp_ns: int = 0                 # the source's timestamp, 0 when it has none
     device_frame_number: int | None = None   # the source's frame counter, when it has one
     spacing: tuple[float, float] | None = None  # m/px the source reports (OpenIGTLink does)
+
+
+class FrameQueue:
+    """Hand-over from a back end's reader thread (which stamps each frame as it arrives) to `read()`.
+
+    Bounded: when `read()` falls behind, the oldest frames go (the drop detector counts them).
+    """
+
+    def __init__(self, maxlen: int) -> None:
+        self._frames: deque[RawFrame] = deque(maxlen=maxlen)
+        self._ready = threading.Condition()
+        self.broken = False
+
+    def put(self, raw: RawFrame) -> None:
+        with self._ready:
+            self._frames.append(raw)
+            self._ready.notify_all()
+
+    def mark_broken(self) -> None:
+        """The reader thread has ended: the link is lost."""
+        with self._ready:
+            self.broken = True
+            self._ready.notify_all()
+
+    def clear(self) -> None:
+        with self._ready:
+            self._frames.clear()
+
+    def reset(self) -> None:
+        """Empty and whole again, for a new connection."""
+        with self._ready:
+            self._frames.clear()
+            self.broken = False
+
+    def take(self, timeout_s: float) -> RawFrame | None:
+        """The oldest frame; None when none came in time or the link is broken (`broken` says which)."""
+        with self._ready:
+            self._ready.wait_for(lambda: self._frames or self.broken, timeout=timeout_s)
+            return self._frames.popleft() if self._frames else None
 
 
 @dataclass

@@ -18,13 +18,12 @@ import socket
 import struct
 import threading
 import time
-from collections import deque
 from urllib.parse import urlparse
 
 import numpy as np
 from pyigtl.messages import CRC64, ImageMessage, MessageBase
 
-from spinemotion.drivers.us.base import FrameGrabber, RawFrame
+from spinemotion.drivers.us.base import FrameGrabber, FrameQueue, RawFrame
 from spinemotion.errors import ConfigError, DeviceTimeoutError, DeviceUnavailableError, ProtocolError
 
 log = logging.getLogger(__name__)
@@ -96,9 +95,7 @@ class IgtlGrabber(FrameGrabber):
         self.url = url
         self.host, self.port, self.device_name = parse_igtl_url(url)
         self.connect_timeout_s = connect_timeout_s
-        self._frames: deque[RawFrame] = deque(maxlen=QUEUE_FRAMES)
-        self._ready = threading.Condition()
-        self._broken = False
+        self._queue = FrameQueue(QUEUE_FRAMES)
         self._stop = threading.Event()
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
@@ -115,7 +112,7 @@ class IgtlGrabber(FrameGrabber):
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.settimeout(0.2)
         self._sock = sock
-        self._broken = False
+        self._queue.reset()
         self._stop.clear()
         self._thread = threading.Thread(target=self._reader, args=(sock,), name="us-igtl", daemon=True)
         self._thread.start()
@@ -137,9 +134,7 @@ class IgtlGrabber(FrameGrabber):
                     break
                 self._message(header, body, time.time_ns())
         finally:
-            with self._ready:
-                self._broken = True
-                self._ready.notify_all()
+            self._queue.mark_broken()
 
     def _recv_exact(self, sock: socket.socket, n: int) -> bytes | None:
         chunks, got = [], 0
@@ -168,19 +163,16 @@ class IgtlGrabber(FrameGrabber):
             return
         if raw is None:
             return
-        with self._ready:
-            self._frames.append(raw)
-            self._ready.notify_all()
+        self._queue.put(raw)
 
     # -- grabber ---------------------------------------------------------------------------------
 
     def _grab(self, timeout_s: float) -> RawFrame:
-        with self._ready:
-            self._ready.wait_for(lambda: self._frames or self._broken, timeout=timeout_s)
-            if self._frames:
-                return self._frames.popleft()
-            if self._broken:
-                raise self._link_lost(f"frame grabber: connection to {self.url} lost")
+        raw = self._queue.take(timeout_s)
+        if raw is not None:
+            return raw
+        if self._queue.broken:
+            raise self._link_lost(f"frame grabber: connection to {self.url} lost")
         self.counters.timeouts += 1
         raise DeviceTimeoutError(f"frame grabber: no IMAGE from {self.url} within {timeout_s} s")
 
@@ -198,8 +190,7 @@ class IgtlGrabber(FrameGrabber):
         thread, self._thread = self._thread, None
         if thread is not None:
             thread.join(timeout=1.0)
-        with self._ready:
-            self._frames.clear()
+        self._queue.clear()
 
 
 def _spacing(ijk_to_world: np.ndarray) -> tuple[float, float]:

@@ -12,11 +12,10 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
 
 import cv2
 
-from spinemotion.drivers.us.base import FrameGrabber, RawFrame
+from spinemotion.drivers.us.base import FrameGrabber, FrameQueue, RawFrame
 from spinemotion.errors import DeviceTimeoutError, DeviceUnavailableError
 
 log = logging.getLogger(__name__)
@@ -40,9 +39,7 @@ class OpenCvGrabber(FrameGrabber):
     def __init__(self, url: str, spacing: tuple[float, float], roi: tuple[int, int, int, int] | None = None,
                  expected_rate_hz: float = 30.0, latency_s: float = 0.0, max_failures: int = 3) -> None:
         self.url = url
-        self._frames: deque[RawFrame] = deque(maxlen=QUEUE_FRAMES)
-        self._ready = threading.Condition()
-        self._broken = False
+        self._queue = FrameQueue(QUEUE_FRAMES)
         self._stop = threading.Event()
         self._capture: cv2.VideoCapture | None = None
         self._thread: threading.Thread | None = None
@@ -59,7 +56,7 @@ class OpenCvGrabber(FrameGrabber):
             raise DeviceUnavailableError(f"frame grabber: OpenCV cannot open {self.url}")
         capture.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # a V4L2 grabber must not queue stale frames
         self._capture = capture
-        self._broken = False
+        self._queue.reset()
         self._stop.clear()
         self._thread = threading.Thread(target=self._reader, name="us-capture", daemon=True)
         self._thread.start()
@@ -70,21 +67,16 @@ class OpenCvGrabber(FrameGrabber):
             ok, image = capture.read()
             stamp_ns = time.time_ns()
             if not ok or image is None:
-                with self._ready:
-                    self._broken = True
-                    self._ready.notify_all()
+                self._queue.mark_broken()
                 return
-            with self._ready:
-                self._frames.append(RawFrame(image, stamp_ns))
-                self._ready.notify_all()
+            self._queue.put(RawFrame(image, stamp_ns))
 
     def _grab(self, timeout_s: float) -> RawFrame:
-        with self._ready:
-            self._ready.wait_for(lambda: self._frames or self._broken, timeout=timeout_s)
-            if self._frames:
-                return self._frames.popleft()
-            if self._broken:
-                raise self._link_lost(f"frame grabber: {self.url} stopped delivering frames")
+        raw = self._queue.take(timeout_s)
+        if raw is not None:
+            return raw
+        if self._queue.broken:
+            raise self._link_lost(f"frame grabber: {self.url} stopped delivering frames")
         self.counters.timeouts += 1
         raise DeviceTimeoutError(f"frame grabber: no frame from {self.url} within {timeout_s} s")
 
@@ -100,5 +92,4 @@ class OpenCvGrabber(FrameGrabber):
         capture, self._capture = self._capture, None
         if capture is not None and (thread is None or not thread.is_alive()):
             capture.release()
-        with self._ready:
-            self._frames.clear()
+        self._queue.clear()
