@@ -60,6 +60,12 @@ class CalibrationCheck:
                 raise ScanError("the robot node is not running (start the rig with `spinemotion up`)")
             ctx.control.sleep(0.2)
             ctx.alive = ctx.bus.alive_nodes(timeout_s=1.0)  # type: ignore[attr-defined]
+        # The other nodes this rig configures may still be loading (the phantom's meshes, the models):
+        # give them the same start-up window, then go on with what is up and warn about the rest.
+        wanted = {spec.name for spec in ctx.config.nodes} & ({"mock_phantom"} | set(OPTIONAL_NODES))
+        while not wanted <= ctx.alive and time.monotonic() < deadline:
+            ctx.control.sleep(0.2)
+            ctx.alive = ctx.bus.alive_nodes(timeout_s=1.0)  # type: ignore[attr-defined]
         while not ctx.robot.commanding():
             if time.monotonic() > deadline:
                 state = ctx.robot.state

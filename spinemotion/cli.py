@@ -83,6 +83,19 @@ def build_app() -> typer.Typer:
     return app
 
 
+class CurrentStderrHandler(logging.StreamHandler):
+    """A stream handler on whatever `sys.stderr` is at each record, not the one at set-up: pytest and rich
+    swap stderr, and a node thread that outlives the swap must not log into a closed file."""
+
+    @property
+    def stream(self):  # type: ignore[override]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:  # StreamHandler.__init__ assigns it; the property ignores that
+        pass
+
+
 def setup_logging(level: int = logging.INFO) -> None:
     """Logs to stderr with level and source; rich formatting when stderr is a terminal."""
     root = logging.getLogger()
@@ -94,7 +107,7 @@ def setup_logging(level: int = logging.INFO) -> None:
         handler: logging.Handler = RichHandler(show_path=False, rich_tracebacks=False)
         handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
     else:
-        handler = logging.StreamHandler(sys.stderr)
+        handler = CurrentStderrHandler()
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(name)s: %(message)s"))
     root.addHandler(handler)
     root.setLevel(level)
