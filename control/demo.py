@@ -25,7 +25,6 @@ import json
 import logging
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,8 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from spinemotion.config import NodeSpec, RigConfig, dump_config, load_config
+from spinemotion.control.calibrate import calibrate_hand_eye, pose_T, rearm_robot
 from spinemotion.errors import SpinemotionError
-from spinemotion.geometry import from_quat, from_rotvec, make_T
 
 log = logging.getLogger(__name__)
 
@@ -172,145 +171,6 @@ def probe_calibration_nominal(config: RigConfig) -> np.ndarray:
     from spinemotion.drivers.kuka.node import tool_transform
 
     return nominal_T_F_U(tool_transform(config.robot.tool_xyz, config.robot.tool_rpy), image_width_m(config))
-
-
-def _pose_T(pose) -> np.ndarray:
-    q, p = pose.orientation, pose.position
-    return from_quat([q.x, q.y, q.z, q.w], [p.x, p.y, p.z])
-
-
-def hand_eye_poses(T_R_F0: np.ndarray, tip_F: np.ndarray, count: int, rng: np.random.Generator) -> list:
-    """Flange targets around the start pose: tilts of 6-12 deg about the probe tip, lifted 0-2 cm
-    (hand-eye needs rotations about different axes; the tip pivot keeps the probe over the table)."""
-    targets = []
-    tip_R = T_R_F0[:3, :3] @ tip_F + T_R_F0[:3, 3]
-    for k in range(count):
-        axis = rng.normal(size=3)
-        axis /= np.linalg.norm(axis)
-        angle = np.radians(6.0 + 6.0 * (k % 3) / 2.0)
-        R = from_rotvec(axis * angle)
-        lift = make_T(t=[0.0, 0.0, 0.01 + 0.01 * (k % 2)])
-        pivot = make_T(t=tip_R) @ R @ make_T(t=-tip_R)
-        targets.append(lift @ pivot @ T_R_F0)
-    return targets
-
-
-def calibrate_hand_eye(bus, config: RigConfig, count: int, stop: threading.Event) -> tuple[np.ndarray, dict]:
-    """T_O_R from paired robot flange poses and tracked probe-marker poses, collected over the bus."""
-    from spinemotion.drivers.kuka.node import tool_transform
-    from spinemotion.fusion.calibration import hand_eye
-    from spinemotion.msgs import CommandReply, MoveToRequest, RobotState, TrackerTools
-
-    flange: deque = deque(maxlen=500)
-    marker: deque = deque(maxlen=500)
-
-    def on_state(msg: RobotState) -> None:
-        if msg.HasField("T_R_F"):
-            flange.append((int(msg.stamp_ns), _pose_T(msg.T_R_F)))
-
-    def on_tools(msg: TrackerTools) -> None:
-        for tool in msg.tools:
-            if tool.name == "probe" and tool.status == 0:  # TOOL_OK
-                marker.append((int(msg.stamp_ns), _pose_T(tool.T_O_T)))
-
-    states = bus.subscriber("robot/state", RobotState, on_state, maxlen=64)
-    tools = bus.subscriber("tracker/tools", TrackerTools, on_tools, maxlen=64)
-    notes: list[str] = []
-    start = _wait_commanding(bus, states, stop, notes)
-    T_R_F0 = _pose_T(start.T_R_F)
-    tip_F = tool_transform(config.robot.tool_xyz, config.robot.tool_rpy)[:3, 3]
-    pairs_R_F, pairs_O_M, skipped = [], [], []
-    from spinemotion.control.protocol import pose_msg
-
-    targets = [*hand_eye_poses(T_R_F0, tip_F, count, np.random.default_rng(7)), T_R_F0]
-    for i, T in enumerate(targets):
-        if stop.is_set():
-            break
-        request = MoveToRequest(stamp_ns=time.time_ns(), flange=pose_msg(T), velocity_scale=0.5, wait=True)
-        try:
-            reply = bus.call("robot", "move_to", request, CommandReply, 30.0)
-        except SpinemotionError as err:
-            skipped.append(f"pose {i}: {err}")
-            continue
-        if not (reply.accepted and reply.done):
-            skipped.append(f"pose {i}: {reply.reason}")
-            continue
-        if i == len(targets) - 1:
-            break  # back at the start pose
-        pair = _still_pair(flange, marker, T)
-        if isinstance(pair, str):
-            skipped.append(f"pose {i}: {pair}")
-            continue
-        pairs_R_F.append(pair[0])
-        pairs_O_M.append(pair[1])
-    states.undeclare()
-    tools.undeclare()
-    T_O_R, T_F_M, residuals = hand_eye(pairs_R_F, pairs_O_M)
-    residuals["skipped"] = skipped
-    residuals["notes"] = notes
-    residuals["T_F_M"] = T_F_M.tolist()
-    return T_O_R, residuals
-
-
-def _wait_commanding(bus, states, stop: threading.Event, notes: list[str], timeout_s: float = 20.0):
-    """The robot's latest state once it commands; one robot/cmd/reset (noted) when it does not."""
-    for attempt in range(2):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and not stop.is_set():
-            msg = states.latest()
-            if msg is not None and msg.session_state == COMMANDING_ACTIVE and msg.HasField("T_R_F"):
-                return msg
-            time.sleep(0.1)
-        if attempt == 0:
-            notes.append(rearm_robot(bus, "before hand-eye calibration"))
-    raise SpinemotionError(f"hand-eye: the robot was not commanding within {timeout_s:.0f} s of a reset")
-
-
-def rearm_robot(bus, when: str) -> str:
-    """robot/cmd/reset, as the unattended operator: on a starved 2-core machine the FRI link can miss
-    its 100 ms deadline, and the robot node (rightly) waits for an operator's reset. Returns the note."""
-    from spinemotion.msgs import CommandReply, SimpleRequest
-
-    reply = bus.call("robot", "reset", SimpleRequest(stamp_ns=time.time_ns(), reason=f"demo: {when}"),
-                     CommandReply, 20.0)
-    note = f"the FRI session had left commanding {when}; re-armed with robot/cmd/reset"
-    log.warning("demo: %s (%s)", note, reply.reason or "ok")
-    return note
-
-
-def _mean_pose(Ts: list[np.ndarray]) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    R = Rotation.from_matrix(np.stack([T[:3, :3] for T in Ts])).mean().as_matrix()
-    return make_T(R, np.mean([T[:3, 3] for T in Ts], axis=0))
-
-
-def _spread_m(Ts: list[np.ndarray]) -> float:
-    p = np.array([T[:3, 3] for T in Ts])
-    return float(np.max(np.linalg.norm(p - p.mean(axis=0), axis=1)))
-
-
-def _still_pair(flange: list, marker: list, target: np.ndarray, window_s: float = 0.6,
-                tries: int = 6) -> tuple[np.ndarray, np.ndarray] | str:
-    """Mean flange and probe-marker poses over a window in which both were still (by their own
-    stamps: a loaded machine delivers tracker frames late), or why there was none."""
-    reason = "no samples"
-    for _ in range(tries):
-        since = time.time_ns()
-        time.sleep(window_s)
-        F = [T for t, T in list(flange) if t >= since]
-        M = [T for t, T in list(marker) if t >= since]
-        if len(F) < 3 or len(M) < 5:
-            reason = f"{len(F)} robot states and {len(M)} marker poses in {window_s} s"
-            continue
-        if _spread_m(F) > 0.1e-3 or _spread_m(M) > 1.0e-3:
-            reason = f"still moving (flange {_spread_m(F) * 1e3:.2f} mm, marker {_spread_m(M) * 1e3:.2f} mm)"
-            continue
-        T_R_F = _mean_pose(F)
-        if np.linalg.norm(T_R_F[:3, 3] - target[:3, 3]) > 2e-3:
-            return "the flange is not at the target"
-        return T_R_F, _mean_pose(M)
-    return reason
 
 
 # -- 4. the run: what the scorer hears on the bus -----------------------------------------------------
@@ -597,7 +457,7 @@ def run_demo(opts: DemoOptions, progress: Progress | None = None,
 
         say("hand_eye", 0.1, "hand-eye calibration: robot poses and tracked probe marker")
         clock = time.monotonic()
-        T_O_R, residuals = calibrate_hand_eye(bus, config, opts.hand_eye_poses, stop)
+        T_O_R, residuals = calibrate_hand_eye(bus, config, opts.hand_eye_poses, stop, rearm=True)
         config.calibration.T_O_R = save_calibration(
             calib / "T_O_R.json", "hand-eye (robot_world, emulated rig)", residuals, T_O_R)
         timings["hand_eye_s"] = time.monotonic() - clock
@@ -758,7 +618,7 @@ def score_tracking(run: DemoRun, collector: Collector, samples: int = 16) -> dic
         direction = dir_true[k] if k is not None else "neutral"
         fraction = series[i][2]
         poses_P = phantom.neutral() if direction == "neutral" else phantom.pose_at(direction, fraction)
-        poses_C = {v.level: _pose_T(v.T_C_L) for v in m.vertebrae}
+        poses_C = {v.level: pose_T(v.T_C_L) for v in m.vertebrae}
         errors = scorer.errors(poses_P, poses_C, max_points=TRACKING_POINTS)
         trial = Trial(config.phantom.seed, m.direction, errors, fraction)
         trials.append(trial.summary())

@@ -28,6 +28,7 @@ LAYER_COMMANDS = [
     "spinemotion.drivers.devices_cli",
     "spinemotion.control.cli",
     "spinemotion.control.demo_cli",
+    "spinemotion.control.calibrate_cli",
     "spinemotion.perception.cli",
     "spinemotion.fusion.cli",
     "spinemotion.fuzzing",
@@ -42,6 +43,7 @@ class Groups:
     bench: typer.Typer
     eval: typer.Typer
     sim: typer.Typer
+    calibrate: typer.Typer
 
 
 def build_app() -> typer.Typer:
@@ -58,6 +60,8 @@ def build_app() -> typer.Typer:
         eval=typer.Typer(help="Accuracy evaluations on the simulated phantom; each prints JSON.",
                          no_args_is_help=True),
         sim=typer.Typer(help="The mock_hw simulators: phantom, CBCT, B-mode.", no_args_is_help=True),
+        calibrate=typer.Typer(help="The rig's calibrations: hand-eye, probe, temporal; each writes a file.",
+                              no_args_is_help=True),
     )
 
     @app.callback()
@@ -80,6 +84,7 @@ def build_app() -> typer.Typer:
     app.add_typer(groups.bench, name="bench")
     app.add_typer(groups.eval, name="eval")
     app.add_typer(groups.sim, name="sim")
+    app.add_typer(groups.calibrate, name="calibrate")
     return app
 
 
