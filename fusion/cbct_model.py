@@ -311,6 +311,11 @@ def surface(
     sub = np.pad(field[tuple(box)], 1, constant_values=threshold - 1000.0)
     verts, faces, _, _ = marching_cubes(sub, level=threshold)
     verts += np.array([b.start for b in box]) - 1.0
+    # skimage winds its triangles inward (its returned normals point out, the faces' do not), and a
+    # mirroring affine (an LPS index order) turns them again; fix_normals below repairs an inverted
+    # mesh only when it is watertight, which the decimated surfaces often are not, so orient here
+    if np.linalg.det(affine[:3, :3]) > 0:
+        faces = faces[:, ::-1]
     mesh = trimesh.Trimesh(verts @ affine[:3, :3].T * 1e-3 + affine[:3, 3] * 1e-3, faces, process=True)
     pieces = mesh.split(only_watertight=False)
     if len(pieces) > 1:
@@ -320,7 +325,7 @@ def surface(
     if len(mesh.faces) > params.target_faces:
         mesh = mesh.simplify_quadric_decimation(face_count=params.target_faces)
     trimesh.repair.fix_normals(mesh)
-    if mesh.is_watertight and mesh.volume < 0:
+    if mesh.volume < 0:  # the signed volume of a nearly closed surface still says which way it faces
         mesh.invert()
     return mesh
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from spinemotion.errors import ConfigError
 from spinemotion.fusion.cbct_model import CbctModelParams, extract_model, read_volume
@@ -40,6 +41,12 @@ def test_cbct_model_from_nifti_nrrd_and_label_map(cbct_volume) -> None:
             d = point_mesh_distance(np.asarray(truth.vertices), model.mesh_C(level))
             assert np.median(d) < 0.2e-3, (source, level, np.median(d))
             assert np.linalg.norm(model.centroid_C(level) - truth.centroid) < 0.5e-3
+            # normals point out of the bone, as the true surface's do (registration's visibility and
+            # point-to-plane residuals read them; inverted ones once sent the chain correction 8 mm off)
+            mesh = model.mesh_C(level)
+            _, face = cKDTree(mesh.triangles_center).query(np.asarray(truth.vertices))
+            agree = np.einsum("ij,ij->i", mesh.face_normals[face], np.asarray(truth.vertex_normals))
+            assert np.median(agree) > 0.9, (source, level, np.median(agree))
         np.testing.assert_allclose(model.axes.anterior, [0, 1, 0], atol=0.05)  # RAS: anterior is +y
 
 
