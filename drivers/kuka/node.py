@@ -78,6 +78,8 @@ class RobotNode:
         self.thread: threading.Thread | None = None
         self.fault: str | None = None
         self.sunrise: Any = None
+        self._last_session = 0
+        self._stop_requested = False  # commanding ended by robot/cmd/stop: not a trip
         from spinemotion.control.robot_service import node_stages
 
         self.stages = node_stages(self)  # sweep + safety supervisor after the trajectory (issue 6)
@@ -124,6 +126,7 @@ class RobotNode:
         except DeviceTimeoutError as err:
             self.fault = str(err)
             self.runtime.status, self.runtime.message = "error", self.fault
+            self._report_trip("fri_link", self.fault)
             log.error("robot: %s", err)
             with contextlib.suppress(SpinemotionError, OSError):
                 self._sunrise().hold()  # the second way to halt the arm
@@ -148,6 +151,7 @@ class RobotNode:
                 status = channel.status()
                 if status.fri != "IDLE":
                     channel.fri_stop()
+                self._stop_requested = False
                 channel.fri_start(rc.client_host, self.client.port, rc.send_period_s, rc.control_mode)
                 self.runtime.status, self.runtime.message = "ok", "FRI COMMANDING_ACTIVE"
                 return
@@ -188,6 +192,29 @@ class RobotNode:
         stats = self.client.stats
         m.late_replies, m.lost_packets = stats.late_replies, stats.lost_packets
         self._publisher.put(m)
+        if state.session_state != self._last_session:
+            self._on_session_change(self._last_session, state)
+            self._last_session = state.session_state
+
+    def _on_session_change(self, before: int, state: Any) -> None:
+        """Commanding that ends without robot/cmd/stop (the controller aborted the overlay: quality, a
+        safety stop) is a trip: reported on scan/state and in the node's health until a reset."""
+        from spinemotion.drivers.kuka.protocol import Quality, SafetyState, SessionState
+
+        if before != SessionState.COMMANDING_ACTIVE or self._stop_requested:
+            return
+        reason = (f"FRI commanding ended by the controller: session {SessionState(state.session_state).name}, "
+                  f"quality {Quality(state.quality).name}")
+        if state.safety_state != SafetyState.NORMAL_OPERATION:
+            reason += f", controller safety state {SafetyState(state.safety_state).name}"
+        self.runtime.status, self.runtime.message = "error", f"{reason}; the controller holds the arm, send reset"
+        self._report_trip("fri_session", reason)
+
+    def _report_trip(self, kind: str, reason: str) -> None:
+        """Onto scan/state through the stages' trip log (the robot node's trip publisher drains it)."""
+        from spinemotion.control.safety import Trip
+
+        self.stages.trips.add(Trip(time.time_ns(), kind, reason, "hold", time.monotonic()))
 
     # -- commands ------------------------------------------------------------------------------
 
@@ -257,6 +284,7 @@ class RobotNode:
         """Stops at the full deceleration limits, then ends the FRI overlay (the controller holds)."""
         from spinemotion.msgs import CommandReply
 
+        self._stop_requested = True
         if self.client is not None and self.client.active:
             self.trajectory.request_stop(1.0).wait(5.0)
         with contextlib.suppress(SpinemotionError, OSError):
