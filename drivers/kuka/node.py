@@ -203,11 +203,12 @@ class RobotNode:
 
         if before != SessionState.COMMANDING_ACTIVE or self._stop_requested:
             return
-        reason = (f"FRI commanding ended by the controller: session {SessionState(state.session_state).name}, "
-                  f"quality {Quality(state.quality).name}")
+        session, quality = SessionState(state.session_state).name, Quality(state.quality).name
+        reason = f"FRI commanding ended by the controller: session {session}, quality {quality}"
         if state.safety_state != SafetyState.NORMAL_OPERATION:
             reason += f", controller safety state {SafetyState(state.safety_state).name}"
-        self.runtime.status, self.runtime.message = "error", f"{reason}; the controller holds the arm, send reset"
+        self.runtime.status = "error"
+        self.runtime.message = f"{reason}; the controller holds the arm, send reset"
         self._report_trip("fri_session", reason)
 
     def _report_trip(self, kind: str, reason: str) -> None:
