@@ -276,6 +276,8 @@ class LiveTracking:
     def _track(self, ctx: ScanContext, level: str) -> None:
         scan = ctx.config.scan
         emulated = scan.unattended and "mock_phantom" in ctx.alive and bool(scan.directions)
+        if "fusion" in ctx.alive:
+            self._load_fusion(ctx)
         if "perception" in ctx.alive:
             _call(ctx, "perception", "track_start", level)
         if emulated:  # the phantom swings between neutral and 60 % of the first bend, as an operator does
@@ -295,6 +297,26 @@ class LiveTracking:
             if emulated:
                 _bend(ctx, bend_request("neutral", 0.0, 1.0))
             ctx.results.setdefault("tracking", {})["duration_s"] = round(time.monotonic() - started, 1)
+
+    @staticmethod
+    def _load_fusion(ctx: ScanContext) -> None:
+        """Hands this scan's registration of the tracked direction to the fusion node (fusion/cmd/load)."""
+        from spinemotion.msgs import TrackingModelRequest
+
+        direction = ctx.config.fusion.track_direction
+        path = ctx.out_dir / f"registration_{direction}.json"
+        if not path.exists():
+            ctx.warn(f"live tracking: no registration of {direction} in this scan; the fusion node tracks "
+                     "with what it has loaded, if anything")
+            return
+        request = TrackingModelRequest(stamp_ns=time.time_ns(), model_dir=str(ctx.config.scan.model or ""),
+                                       registration=str(path))
+        try:
+            reply = ctx.bus.call("fusion", "load", request, CommandReply, 30.0)  # type: ignore[attr-defined]
+        except (BusError, DeviceTimeoutError) as err:
+            raise ScanError(f"fusion/cmd/load: {err}") from err
+        if not reply.accepted:
+            raise ScanError(f"fusion/cmd/load rejected: {reply.reason}")
 
     @staticmethod
     def _hold_until_done(ctx: ScanContext, started: float) -> None:

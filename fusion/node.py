@@ -1,9 +1,11 @@
 """`spinemotion node fusion`: live bend tracking on the bus.
 
-Loads the spine model and the registration results named in the config's `fusion` section, then
-turns the tracked vertebra's integrated in-plane motion (`perception/l1_motion`, RegionMotion) into
-s with the Kalman filter and publishes `fusion/bend` (s, ds/dt, variance) and `fusion/vertebrae`
-(every vertebra's pose in C) per message. The held probe's image pose comes from `robot/state`
+Loads the spine model and the registration results named in the config's `fusion` section (or, when
+the config names none yet, waits for `fusion/cmd/load`, which the scan protocol sends once the sweeps
+are registered; a later load replaces the model being tracked), then turns the tracked vertebra's
+integrated in-plane motion (`perception/l1_motion`, RegionMotion) into s with the Kalman filter and
+publishes `fusion/bend` (s, ds/dt, variance) and `fusion/vertebrae` (every vertebra's pose in C) per
+message. The held probe's image pose comes from `robot/state`
 through the calibration chain, at the first motion message of a tracking run. Bad messages are
 counted and skipped, never raised into the subscriber.
 """
@@ -19,14 +21,16 @@ from pathlib import Path
 import numpy as np
 
 from spinemotion.config import RigConfig
-from spinemotion.errors import ConfigError, SpinemotionError
+from spinemotion.errors import CommandRejected, ConfigError, SpinemotionError
 from spinemotion.geometry import from_quat, to_quat
 from spinemotion.msgs import (
     BendState,
+    CommandReply,
     Pose,
     Quaternion,
     RegionMotion,
     RobotState,
+    TrackingModelRequest,
     Vector3,
     VertebraPose,
     VertebraPoses,
@@ -73,21 +77,27 @@ def _resolve(config: RigConfig, path: Path) -> Path:
     return path if path.is_absolute() else (base / path).resolve()
 
 
+def load_tracking(config: RigConfig, model_dir: Path,
+                  registration: Path) -> tuple[SpineModel, KinematicModel]:
+    """The spine model and the fitted kinematic model of one registration (ConfigError naming the file)."""
+    spine = load_model(_resolve(config, model_dir))
+    return spine, model_from_results(_resolve(config, registration), spine)
+
+
 def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     from spinemotion.fusion.calibration import CalibrationChain
 
     settings = config.fusion
-    if settings.model_dir is None or settings.track_direction not in settings.registrations:
-        raise ConfigError(
-            f"fusion: needs fusion.model_dir and fusion.registrations[{settings.track_direction!r}]"
-        )
-    spine = load_model(_resolve(config, settings.model_dir))
-    kin = model_from_results(_resolve(config, settings.registrations[settings.track_direction]), spine)
+    loaded: tuple[SpineModel, KinematicModel] | None = None
+    if settings.track_direction in settings.registrations:
+        if settings.model_dir is None:
+            raise ConfigError("fusion: fusion.registrations is set but fusion.model_dir is not")
+        loaded = load_tracking(config, settings.model_dir, settings.registrations[settings.track_direction])
     chain = CalibrationChain.from_config(config.calibration)
     kalman = KalmanParams(
         process_accel=settings.process_accel, displacement_sigma=settings.displacement_sigma
     )
-    state: dict = {"T_R_F": None, "tracker": None, "bad": 0}
+    state: dict = {"T_R_F": None, "tracker": None, "bad": 0, "loaded": loaded}
     with NodeRuntime(config, name, counters=lambda: {"bad_messages": state["bad"]}) as runtime:
         bus = runtime.bus
         bend_pub = bus.publisher("bend", BendState)
@@ -98,6 +108,12 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
             state["T_R_F"] = from_quat([q.x, q.y, q.z, q.w], [p.x, p.y, p.z])
 
         def on_motion(msg: RegionMotion) -> None:
+            if state["loaded"] is None:
+                state["bad"] += 1
+                log.warning("fusion: dropped perception/l1_motion %d: no registration loaded "
+                            "(fusion/cmd/load)", msg.frame_counter)
+                return
+            spine, kin = state["loaded"]
             try:
                 tracker = state["tracker"]
                 if tracker is None or msg.frame_counter <= 1:
@@ -134,19 +150,43 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
                 )
             )
 
+        def publish_neutral() -> None:
+            """The neutral model once, so that perception can label vertebra-wise from the start."""
+            spine, kin = state["loaded"]
+            poses_pub.put(
+                VertebraPoses(
+                    stamp_ns=time.time_ns(),
+                    published_ns=time.time_ns(),
+                    frame_id="C",
+                    s=0.0,
+                    direction=kin.direction,
+                    vertebrae=[VertebraPose(level=lv, T_C_L=pose_message(T))
+                               for lv, T in spine.T_C_L0.items()],
+                )
+            )
+
+        def on_load(req: TrackingModelRequest) -> CommandReply:
+            model_dir = Path(req.model_dir) if req.model_dir else settings.model_dir
+            if model_dir is None or not req.registration:
+                raise CommandRejected("load", "needs a registration file and a model_dir "
+                                      "(or fusion.model_dir)")
+            try:
+                spine, kin = load_tracking(config, model_dir, Path(req.registration))
+            except ConfigError as err:
+                raise CommandRejected("load", str(err)) from err
+            state["loaded"], state["tracker"] = (spine, kin), None
+            publish_neutral()
+            runtime.status, runtime.message = "running", ""
+            return CommandReply(stamp_ns=time.time_ns(), accepted=True, done=True,
+                                reason=f"tracking {kin.direction} with {', '.join(kin.levels)}")
+
         bus.subscriber("robot/state", RobotState, on_state)
         bus.subscriber("perception/l1_motion", RegionMotion, on_motion)
-        # publish the neutral model once so that perception can label vertebra-wise from the start
-        poses_pub.put(
-            VertebraPoses(
-                stamp_ns=time.time_ns(),
-                published_ns=time.time_ns(),
-                frame_id="C",
-                s=0.0,
-                direction=kin.direction,
-                vertebrae=[VertebraPose(level=lv, T_C_L=pose_message(T)) for lv, T in spine.T_C_L0.items()],
-            )
-        )
-        runtime.status = "running"
+        bus.serve("load", TrackingModelRequest, CommandReply, on_load)
+        if state["loaded"] is not None:
+            publish_neutral()
+            runtime.status = "running"
+        else:
+            runtime.status, runtime.message = "waiting", "no registration yet (fusion/cmd/load)"
         while not stop.wait(0.2):
             pass

@@ -7,6 +7,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from spinemotion.bus import Bus
 from spinemotion.config import CalibrationConfig, FusionConfig
@@ -18,10 +19,21 @@ from spinemotion.fusion.node import pose_message
 from spinemotion.fusion.node import run as run_fusion
 from spinemotion.fusion.spine_model import save_model
 from spinemotion.fusion.tracking import InPlaneObserver
-from spinemotion.msgs import BendState, RegionMotion, RobotState, Vector3, VertebraPoses
+from spinemotion.msgs import (
+    BendState,
+    CommandReply,
+    NodeHealth,
+    RegionMotion,
+    RobotState,
+    TrackingModelRequest,
+    Vector3,
+    VertebraPoses,
+)
 
 
-def test_fusion_node_publishes_bend_and_poses(rig_config, tmp_path) -> None:
+@pytest.mark.parametrize("loaded_by", ["config", "command"])
+def test_fusion_node_publishes_bend_and_poses(rig_config, tmp_path, loaded_by: str) -> None:
+    """With the registration in the config at start, or sent later by the scan protocol (fusion/cmd/load)."""
     settings = EvalSettings(anatomy="procedural:L3-L5", seeds=[0], directions=["left_lateral"], noise="none")
     _, result, world = registration_trial(settings, 0, "left_lateral")
     model, rig, phantom = world["model"], world["rig"], world["phantom"]
@@ -41,7 +53,8 @@ def test_fusion_node_publishes_bend_and_poses(rig_config, tmp_path) -> None:
         update={
             "calibration": CalibrationConfig(**files),
             "fusion": FusionConfig(
-                model_dir=tmp_path / "model", registrations={"left_lateral": tmp_path / "reg.json"}
+                model_dir=tmp_path / "model",
+                registrations={"left_lateral": tmp_path / "reg.json"} if loaded_by == "config" else {},
             ),
         }
     )
@@ -55,6 +68,8 @@ def test_fusion_node_publishes_bend_and_poses(rig_config, tmp_path) -> None:
             bends = bus.subscriber("fusion/bend", BendState)
             poses = bus.subscriber("fusion/vertebrae", VertebraPoses)
             bus.wait_for_nodes({"fusion"}, timeout_s=30.0)
+            if loaded_by == "command":
+                load_over_the_bus(bus, tmp_path)
             state = bus.publisher("state", RobotState, node="robot")
             motion = bus.publisher("l1_motion", RegionMotion, node="perception")
             time.sleep(0.3)
@@ -88,3 +103,18 @@ def test_fusion_node_publishes_bend_and_poses(rig_config, tmp_path) -> None:
         stop.set()
         node.join(timeout=10.0)
     assert not node.is_alive()
+
+
+def load_over_the_bus(bus: Bus, tmp_path) -> None:
+    """Without a registration the node says so in its health; a bad file is refused, a good one loads."""
+    health = bus.subscriber("fusion/health", NodeHealth)
+    deadline = time.monotonic() + 10.0
+    while (msg := health.get(timeout_s=10.0)).status != "waiting" and time.monotonic() < deadline:
+        pass
+    assert msg.status == "waiting" and "fusion/cmd/load" in msg.message
+    bad = bus.call("fusion", "load", TrackingModelRequest(registration=str(tmp_path / "missing.json")),
+                   CommandReply, 10.0)
+    assert not bad.accepted and "missing.json" in bad.reason
+    good = bus.call("fusion", "load", TrackingModelRequest(registration=str(tmp_path / "reg.json")),
+                    CommandReply, 10.0)
+    assert good.accepted and "left_lateral" in good.reason

@@ -12,7 +12,13 @@ from google.protobuf.message import Message
 
 from spinemotion.msgs.common_pb2 import Pose, Quaternion, Vector3
 from spinemotion.msgs.devices_pb2 import BoneMask, ToolPose, ToolStatus, TrackerTools, UsFrame, Wrench
-from spinemotion.msgs.fusion_pb2 import BendState, ScanState, VertebraPose, VertebraPoses
+from spinemotion.msgs.fusion_pb2 import (
+    BendState,
+    ScanState,
+    TrackingModelRequest,
+    VertebraPose,
+    VertebraPoses,
+)
 from spinemotion.msgs.node_pb2 import NodeHealth
 from spinemotion.msgs.perception_pb2 import RegionMotion
 from spinemotion.msgs.robot_pb2 import (
@@ -50,6 +56,7 @@ __all__ = [
     "ToolPose",
     "ToolStatus",
     "TrackerTools",
+    "TrackingModelRequest",
     "UsFrame",
     "Vector3",
     "VertebraPose",
@@ -72,7 +79,7 @@ def _foxglove_types() -> dict[str, type[Message]]:
 _OWN = (
     RobotState, MoveToRequest, SweepRequest, SimpleRequest, CommandReply, JointTarget,
     Wrench, TrackerTools, UsFrame, BoneMask, BendState, VertebraPoses, ScanState, NodeHealth,
-    SimProbeState, SimPhantomState, SimBendRequest, RegionMotion,
+    SimProbeState, SimPhantomState, SimBendRequest, RegionMotion, TrackingModelRequest,
 )
 MESSAGE_TYPES: dict[str, type[Message]] = {cls.DESCRIPTOR.full_name: cls for cls in _OWN}
 MESSAGE_TYPES.update(_foxglove_types())

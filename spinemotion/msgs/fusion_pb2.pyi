@@ -70,3 +70,13 @@ class ScanState(_message.Message):
     trip_reason: str
     message: str
     def __init__(self, stamp_ns: _Optional[int] = ..., step: _Optional[str] = ..., status: _Optional[str] = ..., progress: _Optional[float] = ..., overall_progress: _Optional[float] = ..., direction: _Optional[str] = ..., warnings: _Optional[_Iterable[str]] = ..., trip_reason: _Optional[str] = ..., message: _Optional[str] = ...) -> None: ...
+
+class TrackingModelRequest(_message.Message):
+    __slots__ = ("stamp_ns", "model_dir", "registration")
+    STAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    MODEL_DIR_FIELD_NUMBER: _ClassVar[int]
+    REGISTRATION_FIELD_NUMBER: _ClassVar[int]
+    stamp_ns: int
+    model_dir: str
+    registration: str
+    def __init__(self, stamp_ns: _Optional[int] = ..., model_dir: _Optional[str] = ..., registration: _Optional[str] = ...) -> None: ...
