@@ -10,6 +10,7 @@ zenoh:
 nodes:
   - name: recorder
     args: {out: runs/lab/session.mcap}
+  - name: robot                  # FRI client (1 kHz loop) + Sunrise channel; robot/state, robot/cmd/*
   - name: us
     restart: on-failure
   - name: tracker
@@ -18,6 +19,8 @@ nodes:
   - name: ft
     restart: on-failure
     args: {tare_on_start: false}  # tare from the scan protocol (ft/cmd/tare) with the probe in the air
+  - name: perception             # segmentation, compounding of each sweep, L1 motion during tracking
+  - name: fusion                 # waits for the scan's registration (fusion/cmd/load), then tracks s
 
 robot:
   controller_host: 172.31.1.147  # KUKA Sunrise cabinet, KONI port
