@@ -46,6 +46,10 @@ class KinematicModel:
     attenuation: dict[str, float]  # a_l: 1 for the driver, 0 for the fixed bottom level
     s_max: float = 1.0
     residuals: dict[str, np.ndarray] = field(default_factory=dict)  # level -> 4x4 at s = S_max
+    # each residual's twist about its pivot, computed once: live tracking evaluates poses per frame
+    _twists: dict[str, tuple[np.ndarray, np.ndarray]] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
 
     def __post_init__(self) -> None:
         self.u = _unit(self.u, "u")
@@ -70,7 +74,12 @@ class KinematicModel:
         if E is None:
             return np.eye(4)
         P = translation(self.pivots[level])
-        xi = log_se3(np.linalg.inv(P) @ E @ P)
+        cached = self._twists.get(level)
+        if cached is not None and cached[0] is E:  # (a fit may replace a level's residual later)
+            xi = cached[1]
+        else:
+            xi = log_se3(np.linalg.inv(P) @ E @ P)
+            self._twists[level] = (E, xi)
         return P @ exp_se3(xi * (s / self.s_max)) @ np.linalg.inv(P)
 
     def pose(self, level: str, s: float) -> np.ndarray:

@@ -96,15 +96,18 @@ class InPlaneObserver:
         self.T_U_C = inv(T_C_U)
         self.level = level
         self.model = model
+        # the neutral pose and the points' neutral image positions, once: the table below needs
+        # hundreds of displacements, and the node builds it when tracking starts (time is latency)
+        self._T0_inv = inv(model.poses(0.0)[level])
+        self._neutral_U = transform_points(self.T_U_C, self.points_C)[:, :2]
         lo, hi = s_range or (-0.25 * model.s_max, 1.5 * model.s_max)
         self.s_table = np.linspace(lo, hi, steps)
         self.d_table = np.stack([self.displacement(s) for s in self.s_table])
 
     def displacement(self, s: float) -> np.ndarray:
         T = self.model.poses(s)[self.level]
-        T0 = self.model.poses(0.0)[self.level]
-        moved = transform_points(self.T_U_C @ T @ inv(T0), self.points_C)
-        return np.median(moved[:, :2] - transform_points(self.T_U_C, self.points_C)[:, :2], axis=0)
+        moved = transform_points(self.T_U_C @ T @ self._T0_inv, self.points_C)
+        return np.median(moved[:, :2] - self._neutral_U, axis=0)
 
     def s_of(self, d_measured: np.ndarray) -> tuple[float, float]:
         """(s, |dd/ds|): the s whose predicted displacement is nearest the measurement (refined)."""

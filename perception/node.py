@@ -6,22 +6,26 @@ model's levels, for vertebra labels); publishes `us/bone_mask` and, while tracki
 (compounds the frames since `sweep_start` into `<output_dir>/<reason or 'sweep'>.ply` and `.nrrd`;
 the reply's reason is the PLY path), `track_start`, `track_stop`.
 
-Frames are processed in one worker thread from a queue of length 2: when segmentation falls behind
-the probe, the oldest frames are dropped (and counted) rather than the latency growing without bound.
+Frames are processed in one worker thread, always the newest (`spinemotion.handover.Latest`): a frame
+that a newer one replaced before the worker took it is skipped and counted (`skipped_frames`), so a
+stall costs frames, never latency that stays. The bus callbacks only hand over (frames, robot states,
+the model's levels) and never wait for the worker's lock: a callback that blocks holds up Zenoh's
+receive thread and with it every other stream of this process.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
 from spinemotion.config import RigConfig
 from spinemotion.errors import CommandRejected, SpinemotionError
 from spinemotion.geometry import from_quat
+from spinemotion.handover import Latest
 from spinemotion.msgs import (
     BoneMask,
     CommandReply,
@@ -83,63 +87,68 @@ def motion_message(msg: UsFrame, result: FrameResult, level: str, method: str) -
 
 def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     pipeline = PerceptionPipeline(config.perception, chain_from_config(config.calibration))
-    frames: queue.Queue[UsFrame] = queue.Queue(maxsize=2)
-    counters = {"dropped_frames": 0, "decode_errors": 0}
+    frames: Latest[UsFrame] = Latest()
+    models: Latest[dict[str, np.ndarray]] = Latest()
+    flange: deque[tuple[int, np.ndarray]] = deque(maxlen=4096)  # robot states, drained by the worker
+    counters = {"decode_errors": 0, "process_errors": 0}
     lock = threading.Lock()  # the pipeline is used by the worker and by command handlers
-    with NodeRuntime(config, name, counters=lambda: {**pipeline.counters, **counters}) as node:
+
+    def all_counters() -> dict[str, int]:
+        handover = {"received_frames": frames.put_count, "skipped_frames": frames.skipped}
+        return {**pipeline.counters, **counters, **handover}
+
+    with NodeRuntime(config, name, counters=all_counters) as node:
         bus = node.bus
         masks = bus.publisher("bone_mask", BoneMask, node="us")
         motions = bus.publisher("l1_motion", RegionMotion)
 
-        def on_frame(msg: UsFrame) -> None:
-            while True:
-                try:
-                    frames.put_nowait(msg)
-                    return
-                except queue.Full:
-                    try:
-                        frames.get_nowait()
-                        counters["dropped_frames"] += 1
-                    except queue.Empty:
-                        pass
-
         def on_state(msg: RobotState) -> None:
             if msg.HasField("T_R_F"):
-                with lock:
-                    pipeline.add_flange_pose(int(msg.stamp_ns), pose_matrix(msg.T_R_F))
+                flange.append((int(msg.stamp_ns), pose_matrix(msg.T_R_F)))
 
         def on_vertebrae(msg: VertebraPoses) -> None:
-            T_C_L = {v.level: pose_matrix(v.T_C_L) for v in msg.vertebrae}
-            if tuple(T_C_L) != pipeline.levels:
-                with lock:
-                    pipeline.set_model(T_C_L)
+            if tuple(v.level for v in msg.vertebrae) != pipeline.levels:  # tracking repeats the levels
+                models.put({v.level: pose_matrix(v.T_C_L) for v in msg.vertebrae})
 
-        bus.subscriber("us/frame", UsFrame, on_frame)
+        bus.subscriber("us/frame", UsFrame, frames.put)
         bus.subscriber("robot/state", RobotState, on_state)
         bus.subscriber("fusion/vertebrae", VertebraPoses, on_vertebrae)
-        _serve_commands(bus, pipeline, lock)
+        _serve_commands(bus, pipeline, lock, lambda: _drain(pipeline, flange))
         node.status = "ok"
         while not stop.is_set():
-            try:
-                msg = frames.get(timeout=0.2)
-            except queue.Empty:
+            msg = frames.take(0.2)
+            if msg is None:
                 continue
             try:
                 image = decode_frame(msg)
                 with lock:
+                    _drain(pipeline, flange)
+                    model = models.take(0.0)
+                    if model is not None and tuple(model) != pipeline.levels:
+                        pipeline.set_model(model)
                     result = pipeline.process(image, (msg.spacing_x, msg.spacing_y), int(msg.stamp_ns))
             except (ValueError, SpinemotionError) as err:
                 counters["decode_errors"] += 1
                 bus.rate_log.warning("frame", "%s: dropped a frame: %s", name, err)
                 continue
-            masks.put(mask_message(msg, result))
-            if result.motion is not None:
+            except Exception as err:  # a model or OpenCV failure on one frame must not end the worker
+                counters["process_errors"] += 1
+                bus.rate_log.warning("process", "%s: frame %d failed: %r", name, msg.frame_counter, err)
+                continue
+            if result.motion is not None:  # the tracked motion first: it is what live tracking waits for
                 motions.put(
                     motion_message(msg, result, config.perception.track_level, config.perception.flow)
                 )
+            masks.put(mask_message(msg, result))
 
 
-def _serve_commands(bus, pipeline: PerceptionPipeline, lock: threading.Lock) -> None:
+def _drain(pipeline: PerceptionPipeline, flange: deque) -> None:
+    """Robot states handed over since the last frame into the pipeline's pose history (under the lock)."""
+    while flange:
+        pipeline.add_flange_pose(*flange.popleft())
+
+
+def _serve_commands(bus, pipeline: PerceptionPipeline, lock: threading.Lock, drain) -> None:
     def reply(reason: str = "") -> CommandReply:
         return CommandReply(stamp_ns=time.time_ns(), accepted=True, done=True, reason=reason)
 
@@ -152,6 +161,7 @@ def _serve_commands(bus, pipeline: PerceptionPipeline, lock: threading.Lock) -> 
         with lock:
             if pipeline.sweep is None:
                 raise CommandRejected("sweep_stop", "no sweep is being recorded")
+            drain()  # the robot states up to now: the last frames' poses are interpolated
             try:
                 cloud, paths = pipeline.stop_sweep(req.reason or "sweep")
             except SpinemotionError as err:

@@ -31,6 +31,11 @@ from spinemotion.perception.flow import DisplacementTracker, TrackStep, get_flow
 from spinemotion.perception.segmentation import VertebraLabeller, get_segmenter, unlabelled
 
 MAX_RIG_DISTANCE_M = 10.0  # no two frames of a rig are farther apart; a larger translation is in mm
+POSE_TOLERANCE_NS = int(20e6)  # a frame's pose: interpolated, or held at most this far past the last state
+# Vertebra labels only need the frame's pose to a few mm (levels are centimetres apart), and a frame
+# processed as soon as it arrives is often newer than the last robot state (20 Hz on the mock rig):
+# labels may hold the last pose this long (the probe moves <= 2.5 mm in it at the sweep's 10 mm/s).
+LABEL_POSE_TOLERANCE_NS = int(250e6)
 
 
 def load_transform(path: Path | None, what: str) -> np.ndarray:
@@ -70,9 +75,12 @@ class FrameResult:
 
 @dataclass
 class Sweep:
+    """The frames of one sweep; their poses are looked up when it is compounded (`stamps`), when the
+    robot states after each frame have arrived too, so every frame is interpolated, none held."""
+
     images: list[np.ndarray] = field(default_factory=list)
     labels: list[np.ndarray] = field(default_factory=list)
-    poses: list[np.ndarray] = field(default_factory=list)
+    stamps: list[int] = field(default_factory=list)
     spacing_m: tuple[float, float] | None = None
     dropped: int = 0
 
@@ -82,7 +90,8 @@ class PerceptionPipeline:
         self.config = config
         self.chain = chain
         self.segmenter = get_segmenter(config)
-        self.flange = PoseBuffer(max_samples=20000, max_extrapolation_ns=int(20e6))
+        self.flange = PoseBuffer(max_samples=20000, max_extrapolation_ns=POSE_TOLERANCE_NS)
+        self._label_poses = PoseBuffer(max_samples=64, max_extrapolation_ns=LABEL_POSE_TOLERANCE_NS)
         self.labeller: VertebraLabeller | None = None
         self.levels: tuple[str, ...] = ()
         self.sweep: Sweep | None = None
@@ -103,6 +112,7 @@ class PerceptionPipeline:
     def add_flange_pose(self, stamp_ns: int, T_R_F: np.ndarray) -> None:
         try:
             self.flange.add(stamp_ns, T_R_F)
+            self._label_poses.add(stamp_ns, T_R_F)
         except ValueError:  # an older sample than the last one (reordered on the bus): skip it
             self.counters["stale_poses"] += 1
 
@@ -111,10 +121,10 @@ class PerceptionPipeline:
         self.levels = tuple(T_C_L)
         self.labeller = VertebraLabeller.from_poses(T_C_L) if T_C_L else None
 
-    def frame_pose(self, stamp_ns: int) -> np.ndarray | None:
+    def frame_pose(self, stamp_ns: int, buffer: PoseBuffer | None = None) -> np.ndarray | None:
         try:
             shift = round(self.chain.latency_s * 1e9)
-            return self.chain.T_C_U(self.flange.lookup(int(stamp_ns) - shift))
+            return self.chain.T_C_U((buffer or self.flange).lookup(int(stamp_ns) - shift))
         except LookupError:
             return None
 
@@ -128,30 +138,31 @@ class PerceptionPipeline:
             self.counters["bad_frames"] += 1
             raise
         T_C_U = self.frame_pose(stamp_ns)
-        if T_C_U is None:
+        T_label = T_C_U if T_C_U is not None else self.frame_pose(stamp_ns, self._label_poses)
+        if T_label is None:
             self.counters["no_pose"] += 1
-        if self.labeller is not None and T_C_U is not None:
-            labels = self.labeller.label_mask(seg.mask, T_C_U, spacing_m)
+        if self.labeller is not None and T_label is not None:
+            labels = self.labeller.label_mask(seg.mask, T_label, spacing_m)
         else:
             labels = unlabelled(seg.mask)
         motion = self._track(image, labels, spacing_m, stamp_ns)
-        self._record(image, labels, T_C_U, spacing_m)
+        self._record(image, labels, stamp_ns, spacing_m)
         return FrameResult(labels, seg.method, time.perf_counter() - start, T_C_U, motion)
 
     # --- sweeps -------------------------------------------------------------------------------
     def start_sweep(self) -> None:
         self.sweep = Sweep()
 
-    def _record(self, image, labels, T_C_U, spacing_m) -> None:
+    def _record(self, image, labels, stamp_ns: int, spacing_m) -> None:
         sweep = self.sweep
-        if sweep is None or T_C_U is None:
+        if sweep is None:
             return
         if len(sweep.images) >= self.config.sweep_max_frames:
             sweep.dropped += 1
             return
         sweep.images.append(image)
         sweep.labels.append(labels)
-        sweep.poses.append(T_C_U)
+        sweep.stamps.append(int(stamp_ns))
         sweep.spacing_m = spacing_m
         self.counters["sweep_frames"] += 1
 
@@ -160,16 +171,18 @@ class PerceptionPipeline:
     ) -> tuple[LabelledCloud, dict[str, Path]]:
         """Compounds the recorded sweep; writes `<name>.ply` (labelled cloud) and `<name>.nrrd`."""
         sweep, self.sweep = self.sweep, None
-        if sweep is None or not sweep.images:
+        found = [(self.frame_pose(t), k) for k, t in enumerate(sweep.stamps)] if sweep is not None else []
+        posed = [(T, k) for T, k in found if T is not None]
+        self.counters["no_pose"] += len(found) - len(posed)
+        if not posed:
             raise ConfigError("no sweep frames with a robot pose were recorded (was a sweep started?)")
         c = self.config
-        poses = np.array(sweep.poses)
-        cloud = compound(
-            None, np.array(sweep.labels), poses, sweep.spacing_m, c.outlier_neighbours, c.outlier_std
-        )
+        poses = np.array([T for T, _ in posed])
+        labels = np.array([sweep.labels[k] for _, k in posed])
+        cloud = compound(None, labels, poses, sweep.spacing_m, c.outlier_neighbours, c.outlier_std)
         out_dir = Path(out_dir or c.output_dir)
         paths = {"cloud": write_ply(cloud, out_dir / f"{name}.ply")}
-        masks = (np.array(sweep.labels) > 0).astype(np.uint8) * 255
+        masks = (labels > 0).astype(np.uint8) * 255
         volume = compound_volume(masks, poses, sweep.spacing_m, c.voxel_size, c.compounding, c.fill_holes)
         paths["volume"] = write_nrrd(volume, out_dir / f"{name}.nrrd")
         return cloud, paths

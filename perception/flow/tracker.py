@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from spinemotion.perception.flow.base import FlowEstimator
+from spinemotion.perception.flow.base import FlowEstimator, check_pair
 
 
 @dataclass(frozen=True)
@@ -52,13 +52,40 @@ def region_displacement(
     return np.median(vectors, axis=0), len(vectors)
 
 
-class DisplacementTracker:
-    """Integrates the region's in-plane motion frame by frame; `update` per new frame."""
+def region_box(
+    region: np.ndarray, margin_px: int, min_size_px: int = 32
+) -> tuple[slice, slice] | None:
+    """Rows and columns of the region's bounding box widened by `margin_px` (at least `min_size_px`
+    on a side, within the image); None for an empty region."""
+    rows, cols = np.nonzero(region.any(axis=1))[0], np.nonzero(region.any(axis=0))[0]
+    if len(rows) == 0:
+        return None
+    out = []
+    for lo, hi, size in ((rows[0], rows[-1] + 1, region.shape[0]), (cols[0], cols[-1] + 1, region.shape[1])):
+        grow = max(margin_px, (min_size_px - (hi - lo) + 1) // 2)
+        out.append(slice(max(0, lo - grow), min(size, hi + grow)))
+    return out[0], out[1]
 
-    def __init__(self, flow: FlowEstimator, spacing_m: tuple[float, float], min_pixels: int = 20) -> None:
+
+class DisplacementTracker:
+    """Integrates the region's in-plane motion frame by frame; `update` per new frame.
+
+    With `crop_margin_px`, the flow is computed on the region's bounding box widened by that margin
+    only (the region is all the median reads): DIS then costs ~1 ms per pair instead of ~10 ms on a
+    256x256 frame. The margin is well beyond one frame's motion (a few px at 30 Hz) and DIS's patch.
+    """
+
+    def __init__(
+        self,
+        flow: FlowEstimator,
+        spacing_m: tuple[float, float],
+        min_pixels: int = 20,
+        crop_margin_px: int | None = 24,
+    ) -> None:
         self.flow = flow
         self.spacing = np.asarray(spacing_m, dtype=float)
         self.min_pixels = int(min_pixels)
+        self.crop_margin_px = crop_margin_px
         self.reset()
 
     def reset(self) -> None:
@@ -74,7 +101,13 @@ class DisplacementTracker:
         self._region = region_of(bone_mask, tuple(self.spacing))
         if previous is None:
             return None
-        found = region_displacement(self.flow.flow(previous, image), region, self.min_pixels)
+        check_pair(previous, image)  # before cropping: a size mismatch is named, not cropped away
+        margin = self.crop_margin_px
+        box = (slice(None), slice(None)) if margin is None else region_box(region, margin)
+        found = None
+        if box is not None:
+            flow = self.flow.flow(np.ascontiguousarray(previous[box]), np.ascontiguousarray(image[box]))
+            found = region_displacement(flow, region[box], self.min_pixels)
         if found is None:
             self.invalid_steps += 1
             return TrackStep(stamp_ns, np.zeros(2), self.total_m.copy(), 0, False)
