@@ -23,6 +23,7 @@ import numpy as np
 from spinemotion.config import RigConfig
 from spinemotion.errors import CommandRejected, ConfigError, SpinemotionError
 from spinemotion.geometry import from_quat, to_quat
+from spinemotion.handover import Latest
 from spinemotion.msgs import (
     BendState,
     CommandReply,
@@ -42,6 +43,8 @@ from .spine_model import SpineModel, load_model
 from .tracking import BendTracker, InPlaneObserver, KalmanParams
 
 log = logging.getLogger(__name__)
+
+MOTION_BATCH = 32  # motions kept for the worker (~1 s at 30 Hz): filter updates cost ~0.1 ms each
 
 
 def pose_message(T: np.ndarray) -> Pose:
@@ -98,7 +101,16 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
         process_accel=settings.process_accel, displacement_sigma=settings.displacement_sigma
     )
     state: dict = {"T_R_F": None, "tracker": None, "bad": 0, "loaded": loaded}
-    with NodeRuntime(config, name, counters=lambda: {"bad_messages": state["bad"]}) as runtime:
+    # motions are handled in this thread, not Zenoh's, in batches of the newest few: each one updates
+    # the filter (and fusion/bend), only the newest of a batch is turned into vertebra poses; a slow
+    # moment (the observer's table at the first motion) skips old motions instead of queueing them
+    motions: Latest[RegionMotion] = Latest(maxlen=MOTION_BATCH)
+
+    def counters() -> dict[str, int]:
+        return {"bad_messages": state["bad"], "motions": motions.put_count,
+                "skipped_motions": motions.skipped}
+
+    with NodeRuntime(config, name, counters=counters) as runtime:
         bus = runtime.bus
         bend_pub = bus.publisher("bend", BendState)
         poses_pub = bus.publisher("vertebrae", VertebraPoses)
@@ -107,7 +119,7 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
             q, p = msg.T_R_F.orientation, msg.T_R_F.position
             state["T_R_F"] = from_quat([q.x, q.y, q.z, q.w], [p.x, p.y, p.z])
 
-        def on_motion(msg: RegionMotion) -> None:
+        def on_motion(msg: RegionMotion, newest: bool = True) -> None:
             if state["loaded"] is None:
                 state["bad"] += 1
                 log.warning("fusion: dropped perception/l1_motion %d: no registration loaded "
@@ -138,6 +150,8 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
                     frame_counter=msg.frame_counter,
                 )
             )
+            if not newest:
+                return
             poses = tracker.poses()
             poses_pub.put(
                 VertebraPoses(
@@ -181,12 +195,14 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
                                 reason=f"tracking {kin.direction} with {', '.join(kin.levels)}")
 
         bus.subscriber("robot/state", RobotState, on_state)
-        bus.subscriber("perception/l1_motion", RegionMotion, on_motion)
+        bus.subscriber("perception/l1_motion", RegionMotion, motions.put)
         bus.serve("load", TrackingModelRequest, CommandReply, on_load)
         if state["loaded"] is not None:
             publish_neutral()
             runtime.status = "running"
         else:
             runtime.status, runtime.message = "waiting", "no registration yet (fusion/cmd/load)"
-        while not stop.wait(0.2):
-            pass
+        while not stop.is_set():  # checked at least every 0.2 s: the node stops well within 5 s
+            batch = motions.take_all(0.2)
+            for i, msg in enumerate(batch):
+                on_motion(msg, newest=i == len(batch) - 1)

@@ -38,3 +38,13 @@ def test_region_box_widens_within_the_image() -> None:
     rows, cols = region_box(region, margin_px=8, min_size_px=8)
     assert (rows.start, rows.stop, cols.start, cols.stop) == (0, 9, 111, 120)
     assert region_box(np.zeros((10, 10), bool), 4) is None
+
+
+def test_latest_batches_hold_the_newest_few() -> None:
+    slot: Latest[int] = Latest(maxlen=3)
+    for i in range(5):
+        slot.put(i)
+    assert slot.take_all(0.0) == [2, 3, 4] and slot.skipped == 2
+    slot.put(7)
+    slot.put(8)
+    assert slot.take(0.0) == 8 and slot.skipped == 3 and slot.taken == 4
