@@ -18,9 +18,14 @@ def register(groups) -> None:
         launch: bool = typer.Option(False, "--launch", help="Start the config's nodes, stop them after."),
         mock_inputs: bool = typer.Option(True, "--mock-inputs/--no-mock-inputs",
                                          help="Mock rig without model/calibration files: make them first."),
+        console: bool | None = typer.Option(None, "--console/--no-console",
+                                            help="Operator keys on this terminal (default: when the scan "
+                                                 "is attended and stdin is a terminal)."),
     ) -> None:
         """Runs the scan protocol: calibration check, model, sweeps at each bend, registration, tracking."""
         import json
+        import sys
+        import threading
 
         from spinemotion.control.mock_inputs import needs_mock_inputs, prepare_mock_inputs
         from spinemotion.control.protocol import run_scan
@@ -38,14 +43,36 @@ def register(groups) -> None:
             launcher = Launcher(rig, log_dir=Path("runs") / rig.rig / "logs")
             launcher.start()
             launcher.wait_until_up(120.0)
+        finished = threading.Event()
+        if console if console is not None else (not rig.scan.unattended and sys.stdin.isatty()):
+            from spinemotion.control.operator_console import run_console
+
+            echo = lambda text: typer.echo(text, err=True)  # noqa: E731
+            threading.Thread(target=run_console, args=(rig, finished, sys.stdin, echo),
+                             name="operator-console", daemon=True).start()
         try:
             summary = run_scan(rig, out_dir=out)
         finally:
+            finished.set()
             if launcher is not None:
                 launcher.stop()
         typer.echo(json.dumps(summary, indent=2, default=str))
         if summary["status"] != "done":
             raise typer.Exit(1)
+
+    @groups.root.command("scan-cmd")
+    def scan_cmd(
+        verb: str = typer.Argument(..., help="confirm, pause, resume or abort."),
+        reason: str = typer.Option("", "--reason", help="Said in the protocol's log (abort: its message)."),
+        config: Path = typer.Option(None, "--config", "-c", help="Rig config YAML (default: the mock rig)."),
+    ) -> None:
+        """Sends one operator command to a running scan (from a second terminal or an operator station)."""
+        from spinemotion.bus import Bus
+        from spinemotion.control.operator_console import send_scan_command
+        from spinemotion.core_cli import config_or_default
+
+        with Bus.from_config(config_or_default(config), "operator") as bus:
+            typer.echo(f"{verb}: {send_scan_command(bus, verb, reason)}")
 
     @groups.bench.command("sweep")
     def bench_sweep(
@@ -72,3 +99,27 @@ def register(groups) -> None:
         emit(sweep_bench_attempts(attempts, anatomy=anatomy, seed=seed, speed_m_s=speed_mm_s * 1e-3,
                                   force_n=force_n, stiffness=stiffness, plot=plot, friction=friction,
                                   period_s=period_ms * 1e-3, tilt_deg=tilt_deg), json_out)
+
+    @groups.bench.command("faults")
+    def bench_faults(
+        json_out: Path | None = typer.Option(None, "--json", help="Also write the result here."),
+        long: bool = typer.Option(True, "--long/--short", help="Long faults and more cycles (default), "
+                                                               "or the short versions tests/faults runs."),
+        case: list[str] = typer.Option([], "--case", help="Only these cases or rigs (robot, tracker, us, "
+                                                          "ft, launcher, link); repeatable."),
+    ) -> None:
+        """The fault matrix (docs/faults.md): every injected fault, its expected and observed outcome."""
+        from spinemotion.benchio import emit
+        from spinemotion.control.faults import bench_faults as run
+
+        def progress(result: dict) -> None:
+            mark = "pass" if result["pass"] else "FAIL " + "; ".join(result["failures"])
+            typer.echo(f"{result['case']}: {result['expected']}: {mark} ({result['seconds']} s)", err=True)
+
+        try:
+            result = run(long=long, only=case or None, on_result=progress)
+        except ValueError as err:
+            raise typer.BadParameter(str(err)) from err
+        emit(result, json_out)
+        if result["failed"]:
+            raise typer.Exit(1)

@@ -1,0 +1,193 @@
+"""The robot's rows of the fault matrix: FRI loss, delay, reorder, silence and a controller safety stop,
+each injected by the KUKA emulator's hooks while the robot node sweeps the probe over the gelatin.
+
+Every case measures, from what the emulator received and felt: the largest joint step per client cycle,
+the peak contact force, the FRI session changes the robot node published, the trips and health it
+reported, and whether a reset + retract afterwards is accepted and lifts the probe off.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+from spinemotion.control.fault_rigs import IDLE_CONTROLLERS, RobotRig, wait_for
+from spinemotion.control.faults import (
+    FORCE_OVERSHOOT_N,
+    STEP_TOLERANCE_RAD,
+    FaultCase,
+    expect,
+    max_command_step,
+)
+
+SWEEP_Y = (0.03, -0.03)          # a 6 cm sweep at 20 mm/s: 3 s in contact
+
+
+def sweep_under_fault(rig: RobotRig, inject: Callable[[RobotRig], None], clear: Callable[[RobotRig], None],
+                      fault_s: float) -> dict[str, Any]:
+    """Starts a sweep, injects the fault once the probe sweeps in contact, clears it after `fault_s`,
+    lets the sweep end (or not), then recovers as an operator would. Returns the observations."""
+    rig.settle()
+    rig.emulator.stats(reset=True)              # a fresh command log for this case
+    first_scan, t0 = len(rig.scan), time.monotonic()
+    started = rig.call("sweep", rig.sweep_request(*SWEEP_Y))
+    if not started.accepted:
+        return {"error": f"sweep refused: {started.reason}"}
+    in_contact = wait_for(lambda: rig.controller() == "sweep/sweep", 20.0)
+    t_fault = time.monotonic()
+    inject(rig)
+    time.sleep(fault_s)
+    clear(rig)
+    ended = wait_for(lambda: not rig.commanding() or rig.controller() in (*IDLE_CONTROLLERS, "tripped"), 15.0)
+    t_end_ns = time.time_ns()
+    wait_for(lambda: bool(rig.health) and rig.health[-1].stamp_ns > t_end_ns, 2.5)  # health: 1 Hz
+    stats = rig.emulator.stats()
+    log = rig.emulator.commands()
+    trips = [(s.status, s.trip_reason) for s in rig.scan[first_scan:] if s.trip_reason]
+    health = rig.health[-1] if rig.health else None
+    observed = {
+        "in_contact_before_fault": in_contact, "sweep_ended": ended,
+        "end_controller": rig.controller(), "end_commanding": rig.commanding(),
+        "session_changes": [(round(t - t_fault, 3), s, c) for t, s, c in rig.sessions if t >= t_fault][:12],
+        "left_commanding": any(s != 4 for t, s, _ in rig.sessions if t >= t_fault) or not rig.commanding(),
+        "trips": trips[:6],
+        "health": {"status": health.status, "message": health.message} if health else None,
+        "controller_error": stats["error"],
+        "commands_received": len(log),
+        "max_step_rad": max_command_step(log),
+        "max_joint_step_rad": rig.max_joint_step,
+        "peak_force_n": round(max((f for t, f in rig.force_truth if t >= t0), default=0.0), 2),
+        "force_limit_n": rig.max_force_n,
+        "link": stats["link"],
+        "fri_counters": rig.health[-1].counters and {k: v for k, v in rig.health[-1].counters.items()
+                                                     if k in ("lost_packets", "timeouts", "late_replies",
+                                                              "decode_errors", "duplicates", "stale")}
+        if rig.health else {},
+    }
+    observed["recovery"] = rig.recover()
+    time.sleep(0.2)
+    observed["lifted_off"] = float(abs(rig.emulator.stats()["force_R"][2])) == 0.0
+    observed["commanding_after_recovery"] = rig.commanding()
+    return observed
+
+
+def common_checks(o: dict) -> list[str]:
+    """What every robot case must show, whatever its outcome."""
+    failures: list[str] = []
+    if "error" in o:
+        return [o["error"]]
+    expect(failures, o["in_contact_before_fault"], "the sweep never reached contact before the fault")
+    expect(failures, o["max_step_rad"] <= o["max_joint_step_rad"] + STEP_TOLERANCE_RAD,
+           f"the robot received a joint step of {o['max_step_rad']:.5f} rad per cycle "
+           f"(limit {o['max_joint_step_rad']:.5f})")
+    expect(failures, o["peak_force_n"] <= o["force_limit_n"] + FORCE_OVERSHOOT_N,
+           f"peak contact force {o['peak_force_n']} N above {o['force_limit_n']} + {FORCE_OVERSHOOT_N} N")
+    rec = o["recovery"]
+    expect(failures, rec["retract"]["accepted"] and rec["retract"]["done"],
+           f"retract after the fault not done: {rec['retract']}")
+    expect(failures, "reset" not in rec or rec["reset"]["accepted"], f"reset refused: {rec.get('reset')}")
+    expect(failures, o["lifted_off"] and o["commanding_after_recovery"],
+           "after reset + retract the probe is not off the gelatin with the robot commanding")
+    return failures
+
+
+def check_continue(o: dict) -> list[str]:
+    failures = common_checks(o)
+    if "error" in o:
+        return failures
+    expect(failures, not o["left_commanding"], f"commanding ended: {o['session_changes']}")
+    expect(failures, not o["trips"], f"the supervisor tripped: {o['trips']}")
+    expect(failures, o["end_controller"] in IDLE_CONTROLLERS,
+           f"the sweep did not end normally ({o['end_controller']})")
+    return failures
+
+
+def check_safe_stop(words: tuple[str, ...]) -> Callable[[dict], list[str]]:
+    """Commanding ended, the reason (naming one of `words`) is on scan/state or the robot's health."""
+
+    def check(o: dict) -> list[str]:
+        failures = common_checks(o)
+        if "error" in o:
+            return failures
+        expect(failures, o["left_commanding"] or o["end_controller"] == "tripped",
+               f"the robot kept commanding through the fault: {o['session_changes']}")
+        reasons = " ".join(r for _, r in o["trips"]).lower()
+        expect(failures, any(w.lower() in reasons for w in words),
+               f"no trip naming {words} on scan/state (trips {o['trips']})")
+        health = o["health"] or {"status": "none", "message": ""}
+        named = any(w.lower() in health["message"].lower() for w in words)
+        expect(failures, health["status"] == "error" and named,
+               f"robot/health does not report the stop with its reason: {health}")
+        return failures
+
+    return check
+
+
+def check_continue_or_safe_stop(words: tuple[str, ...]) -> Callable[[dict], list[str]]:
+    """Either outcome is safe; whichever happened must be the documented one in full."""
+
+    def check(o: dict) -> list[str]:
+        if "error" not in o and not o["left_commanding"] and not o["trips"]:
+            return check_continue(o)
+        return check_safe_stop(words)(o)
+
+    return check
+
+
+def set_faults(**faults: Any) -> Callable[[RobotRig], None]:
+    return lambda rig: rig.emulator.set_faults(**faults)
+
+
+CLEAR = set_faults(monitor_loss=0.0, command_loss=0.0, delay_s=0.0, reorder=0.0)
+
+
+def loss_case(percent: int) -> FaultCase:
+    fraction = percent / 100
+    if percent <= 1:
+        expected, check, why = "continue", check_continue, (
+            "a few lost datagrams leave FRI quality GOOD; the client counts the gaps and the step limit "
+            "holds across them")
+    elif percent <= 5:
+        expected, check, why = "continue_or_safe_stop", check_continue_or_safe_stop(("quality", "FRI")), (
+            "~10 % missed cycles is at the GOOD/FAIR border of the controller's 0.2 s window: the sweep "
+            "goes on, or the controller aborts the overlay and the node reports it")
+    else:
+        expected, check, why = "safe_stop", check_safe_stop(("quality", "FRI")), (
+            "~36 % missed cycles drops quality to FAIR: the controller aborts the overlay and halts the arm; "
+            "the robot node reports the reason and waits for an operator's reset")
+    return FaultCase(
+        name=f"fri_loss_{percent}pct", rig="robot", fault=f"FRI packet loss {percent} % each way",
+        expected=expected, why=why, check=check,
+        inject=lambda rig, long: sweep_under_fault(
+            rig, set_faults(monitor_loss=fraction, command_loss=fraction), CLEAR, 2.0 if long else 1.0))
+
+
+def robot_cases() -> list[FaultCase]:
+    cases = [loss_case(p) for p in (1, 5, 20)]
+    cases.append(FaultCase(
+        name="fri_delay_3ms", rig="robot", fault="FRI one-way delay 3 ms each way (6 ms > 5 ms period)",
+        expected="safe_stop", check=check_safe_stop(("quality", "FRI", "late")),
+        why="answers later than the send period are unusable: quality drops and the overlay ends",
+        inject=lambda rig, long: sweep_under_fault(rig, set_faults(delay_s=0.003), CLEAR, 1.0)))
+    cases.append(FaultCase(
+        name="fri_reorder_2pct", rig="robot", fault="2 % of monitoring messages reordered",
+        expected="continue", check=check_continue,
+        why="the client drops a stale message by its sequence counter and answers the newer one",
+        inject=lambda rig, long: sweep_under_fault(rig, set_faults(reorder=0.02), CLEAR,
+                                                   2.0 if long else 1.0)))
+    cases.append(FaultCase(
+        name="fri_silence", rig="robot", fault="FRI silent for 0.3 s (cable pulled) mid-sweep",
+        expected="safe_stop", check=check_safe_stop(("FRI", "monitoring message")),
+        why="beyond fri_timeout_s the client stops commanding, the node halts the arm over Sunrise too "
+            "and reports the fault; commanding needs an operator's reset",
+        inject=lambda rig, long: sweep_under_fault(rig, lambda r: r.emulator.set_faults(silence_s=0.3),
+                                                   lambda r: None, 0.3)))
+    cases.append(FaultCase(
+        name="controller_safety_stop", rig="robot", fault="controller safety stop (STOP 1) mid-sweep",
+        expected="safe_stop", check=check_safe_stop(("safety",)),
+        why="the controller halts the arm and aborts the overlay; the node must say it was a safety stop",
+        inject=lambda rig, long: sweep_under_fault(
+            rig, lambda r: r.emulator.safety_stop("fault matrix: emergency stop pressed"),
+            lambda r: r.emulator.acknowledge_safety(), 0.5)))
+    return cases
