@@ -24,6 +24,7 @@ def test_step_is_per_client_cycle_across_lost_commands_and_restarts() -> None:
 ROBOT_OK = {"in_contact_before_fault": True, "max_step_rad": 0.0004, "max_joint_step_rad": 0.002,
             "peak_force_n": 5.0, "force_limit_n": 15.0, "left_commanding": False, "trips": [],
             "end_controller": "hold", "health": {"status": "ok", "message": ""}, "lifted_off": True,
+            "session_changes": [],
             "commanding_after_recovery": True,
             "recovery": {"retract": {"accepted": True, "done": True, "reason": ""}}}
 
