@@ -42,6 +42,10 @@ class IcpParams(BaseModel):
     tukey_c: float = Field(4.685, gt=0)
     scale_floor: float = Field(0.4e-3, gt=0)  # lower bound of the robust scale, m
     max_distance: float = Field(10e-3, gt=0)  # correspondences farther are ignored
+    # degeneracy-aware step (Zhang, Kaess & Singh, ICRA 2016): directions whose information is below
+    # this fraction of the strongest are not moved (a partly seen vertebra slides along them); 0: off
+    degeneracy_ratio: float = Field(0.02, ge=0, lt=1)
+    rotation_length: float = Field(20e-3, gt=0)  # m: makes rotations and translations comparable
     min_points: int = Field(30, ge=6)
     tol_rotation: float = Field(np.radians(0.005), gt=0)
     tol_translation: float = Field(2e-6, gt=0)
@@ -84,17 +88,28 @@ def solve_step(
     weights: np.ndarray,
     centre: np.ndarray,
     metric: str,
+    degeneracy_ratio: float = 0.0,
+    rotation_length: float = 20e-3,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation vector and translation (about `centre`) moving model points onto the cloud."""
+    """Rotation vector and translation (about `centre`) moving model points onto the cloud.
+
+    Point-to-plane steps are solved in the eigenbasis of the (scaled) normal matrix, and directions
+    with less than `degeneracy_ratio` of the strongest eigenvalue are left where they are: the
+    least-squares step there is fitted noise (a patch of one end of a vertebra pins it poorly).
+    """
     x, y = model_pts - centre, cloud_pts - centre
     if metric == "point_to_plane":
-        # n . (x + w x x + t - y) = 0, linearised in (w, t): rows [x x n, n]
-        A = np.hstack([np.cross(x, normals), normals])
+        # n . (x + w x x + t - y) = 0, linearised in (w, t): rows [x x n, n]; rotations scaled by a
+        # length so that the eigenvalues compare like with like
+        A = np.hstack([np.cross(x, normals) / rotation_length, normals])
         b = np.einsum("ij,ij->i", normals, y - x)
         sw = np.sqrt(weights)[:, None]
-        H = (A * sw).T @ (A * sw) + 1e-9 * np.eye(6)
-        xi = np.linalg.solve(H, (A * sw).T @ (b * sw[:, 0]))
-        return xi[:3], xi[3:]
+        H = (A * sw).T @ (A * sw)
+        values, vectors = np.linalg.eigh(H)
+        keep = values > max(degeneracy_ratio * values[-1], 1e-12 * max(values[-1], 1e-30))
+        g = vectors.T @ ((A * sw).T @ (b * sw[:, 0]))
+        xi = vectors[:, keep] @ (g[keep] / values[keep])
+        return xi[:3] / rotation_length, xi[3:]
     wsum = weights.sum()
     mx, my = weights @ x / wsum, weights @ y / wsum
     S = ((x - mx) * weights[:, None]).T @ (y - my)
@@ -172,7 +187,10 @@ def constrained_icp(
             report["skipped"] = "robust weights rejected almost every correspondence"
             break
         centre = T[:3, 3]
-        rotvec, t = solve_step(model_pts[near], normals[near], points_C[near], weights, centre, params.metric)
+        rotvec, t = solve_step(
+            model_pts[near], normals[near], points_C[near], weights, centre, params.metric,
+            params.degeneracy_ratio, params.rotation_length,
+        )
         R, t = constrain_step(rotvec, t, u, v, params)
         step = make_T(t=centre + t) @ make_T(R) @ make_T(t=-centre)
         T = clip_to_trust_region(step @ T, T_start, centre_start, params)

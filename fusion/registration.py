@@ -67,6 +67,7 @@ class CoarseParams(BaseModel):
     points_per_level: int = Field(150, ge=20)
     robust_scale: float = Field(2e-3, gt=0)  # soft-L1 scale of the nearest-neighbour cost, m
     max_iterations: int = Field(40, ge=1)  # of the kinematic ICP; the fine ICP finishes the job
+    matching: str = Field("nearest", pattern="^(nearest|labels)$")  # see coarse_align
 
 
 class RegistrationParams(BaseModel):
@@ -186,6 +187,7 @@ def coarse_align(
     by_level: dict[str, np.ndarray],
     params: CoarseParams,
     initial_offset: np.ndarray | None = None,
+    unlabelled: np.ndarray | None = None,
 ) -> tuple[float, np.ndarray, dict]:
     """(s, driver offset x6, report): a grid over s, then a kinematic ICP over (s, x6).
 
@@ -193,19 +195,28 @@ def coarse_align(
     Levenberg-Marquardt step on point-to-plane residuals (plus a weak point-to-point term so that
     the model cannot slide along flat patches) with those matches held fixed; the Jacobian is a
     finite difference of the model poses only, so no nearest-neighbour search happens inside it.
+
+    `matching="nearest"` (default) matches every point to the nearest posed vertebra, whatever its
+    label: the labels of a sweep come from the neutral model (perception has nothing better before a
+    registration exists), and at a large bend they are a level off at the top, which pulled the
+    driver onto its neighbour's bone. `"labels"` trusts them.
     """
     rng = np.random.default_rng(0)
     moving = [lv for lv in kin.levels if kin.attenuation[lv] > 0 and len(by_level.get(lv, ())) > 0]
     if not moving:
         raise ConfigError("coarse alignment: the cloud has no labelled points on any moving vertebra")
-    sample = {}
-    for lv in moving:
-        pts = by_level[lv]
-        sample[lv] = (
-            pts[rng.choice(len(pts), params.points_per_level, replace=False)]
-            if len(pts) > params.points_per_level
-            else pts
-        )
+    if params.matching == "nearest":
+        pool = np.vstack([by_level[lv] for lv in kin.levels if len(by_level.get(lv, ()))]
+                         + ([unlabelled] if unlabelled is not None and len(unlabelled) else []))
+        count = params.points_per_level * len(kin.levels)
+        points = pool[rng.choice(len(pool), count, replace=False)] if len(pool) > count else pool
+        owner = None  # the nearest vertebra, found again at every iteration
+        match_levels = list(kin.levels)
+    else:
+        picked = [_subsample(by_level[lv], params.points_per_level, rng) for lv in moving]
+        points = np.vstack(picked)
+        owner = np.concatenate([np.full(len(p), i) for i, p in enumerate(picked)])
+        match_levels = moving
     manual = np.zeros(6) if params.manual_offset is None else np.asarray(params.manual_offset, dtype=float)
     if manual.shape != (6,):
         raise ConfigError(
@@ -216,10 +227,10 @@ def coarse_align(
         start = start + np.concatenate([to_rotvec(initial_offset), initial_offset[:3, 3]])
     if not params.auto:
         return 0.0, start, {"auto": False}
+    problem = _CoarseProblem(kin, targets, match_levels, points, owner)
 
     def cost(x: np.ndarray) -> float:
-        poses = kinematic_poses(kin, x[0], x[1:])
-        d = np.concatenate([targets[lv].match(sample[lv], poses[lv])[0] for lv in moving])
+        d = problem.match(kinematic_poses(kin, x[0], x[1:]))[0]
         return float(np.sum(np.sqrt(1.0 + (d / params.robust_scale) ** 2) - 1.0))
 
     offsets = [start] if np.allclose(start, manual) else [start, manual]
@@ -227,46 +238,63 @@ def coarse_align(
         ((cost(np.concatenate([[s], off])), s, off) for s in params.s_grid for off in offsets),
         key=lambda item: item[0],
     )
-    x, iterations = _kinematic_icp(
-        kin, targets, sample, moving, np.concatenate([[grid[0][1]], grid[0][2]]), params
-    )
+    x, iterations = _kinematic_icp(problem, np.concatenate([[grid[0][1]], grid[0][2]]), params)
     return (
         float(x[0]),
         x[1:],
-        {"auto": True, "iterations": iterations, "grid_best_s": grid[0][1], "cost": cost(x)},
+        {"auto": True, "matching": params.matching, "points": len(points), "iterations": iterations,
+         "grid_best_s": grid[0][1], "cost": cost(x)},
     )
+
+
+def _subsample(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    return points[rng.choice(len(points), count, replace=False)] if len(points) > count else points
+
+
+@dataclass
+class _CoarseProblem:
+    """The coarse alignment's points and how each finds its vertebra (fixed owners, or the nearest)."""
+
+    kin: KinematicModel
+    targets: dict[str, SurfaceTarget]
+    levels: list[str]
+    points: np.ndarray
+    owner: np.ndarray | None  # index into levels per point; None: the nearest posed vertebra
+
+    def match(self, poses: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(distance, nearest sample, its normal, owner index) of every point at these poses."""
+        found = [self.targets[lv].match(self.points, poses[lv]) for lv in self.levels]
+        if self.owner is None:
+            owner = np.argmin(np.stack([f[0] for f in found], axis=1), axis=1)
+        else:
+            owner = self.owner
+        rows = np.arange(len(self.points))
+        dist = np.stack([f[0] for f in found], axis=1)[rows, owner]
+        nearest = np.stack([f[1] for f in found], axis=1)[rows, owner]
+        normals = np.stack([f[2] for f in found], axis=1)[rows, owner]
+        return dist, nearest, normals, owner
 
 
 _COARSE_SCALE = np.array([0.3, 0.05, 0.05, 0.05, 5e-3, 5e-3, 5e-3])  # s, rotvec (rad), t (m)
 
 
-def _kinematic_icp(
-    kin: KinematicModel,
-    targets: dict[str, SurfaceTarget],
-    sample: dict[str, np.ndarray],
-    moving: list[str],
-    x: np.ndarray,
-    params: CoarseParams,
-) -> tuple[np.ndarray, int]:
-    points = np.vstack([sample[lv] for lv in moving])
-    owner = np.concatenate([np.full(len(sample[lv]), i) for i, lv in enumerate(moving)])
+def _kinematic_icp(problem: _CoarseProblem, x: np.ndarray, params: CoarseParams) -> tuple[np.ndarray, int]:
+    kin, levels, points = problem.kin, problem.levels, problem.points
     damping, iterations = 1e-3, 0
     x_start = x.copy()
     prior_weight = 1e-3 * np.sqrt(0.1 * len(points))  # one scale unit of offset ~ 10 % of points 1 mm off
     for iterations in range(1, params.max_iterations + 1):  # noqa: B007 (reported)
         poses = kinematic_poses(kin, x[0], x[1:])
-        matched_L, normals_L = np.empty_like(points), np.empty_like(points)
-        for i, lv in enumerate(moving):
-            rows = owner == i
-            T = poses[lv]
-            _, nearest, normals = targets[lv].match(points[rows], T)
-            matched_L[rows] = (nearest - T[:3, 3]) @ T[:3, :3]
-            normals_L[rows] = normals @ T[:3, :3]
+        _, nearest, normals, owner = problem.match(poses)
+        R0 = np.stack([poses[lv][:3, :3] for lv in levels])[owner]
+        t0 = np.stack([poses[lv][:3, 3] for lv in levels])[owner]
+        matched_L = np.einsum("nji,nj->ni", R0, nearest - t0)  # the matches in their vertebra's frame
+        normals_L = np.einsum("nji,nj->ni", R0, normals)
 
-        def residual(x_try: np.ndarray, matched_L=matched_L, normals_L=normals_L) -> np.ndarray:
+        def residual(x_try: np.ndarray, matched_L=matched_L, normals_L=normals_L, owner=owner) -> np.ndarray:
             posed = kinematic_poses(kin, x_try[0], x_try[1:])
-            R = np.stack([posed[lv][:3, :3] for lv in moving])[owner]
-            t = np.stack([posed[lv][:3, 3] for lv in moving])[owner]
+            R = np.stack([posed[lv][:3, :3] for lv in levels])[owner]
+            t = np.stack([posed[lv][:3, 3] for lv in levels])[owner]
             diff = np.einsum("nij,nj->ni", R, matched_L) + t - points
             normal = np.einsum("nij,nj->ni", R, normals_L)
             # a weak prior on the driver offset: the bend s, not the offset, should carry the motion
@@ -357,10 +385,11 @@ def fine_align(
         P = make_T(t=poses[below][:3, 3])
         start = P @ exp_se3(log_se3(inv(P) @ D_below @ P) * (a / a_below)) @ inv(P) @ model.T_C_L0[lv]
         T2, report2 = constrained_icp(seen[lv], pts, start, kin0.u, kin0.v, params)
-        if _fit_cost(seen[lv], pts, T2, params.max_distance) < _fit_cost(
-            seen[lv], pts, poses[lv], params.max_distance
-        ):
-            poses[lv], reports[lv] = T2, {**report2, "restarted_from_chain": True}
+        cost_coarse = _fit_cost(seen[lv], pts, poses[lv], params.max_distance)
+        cost_chain = _fit_cost(seen[lv], pts, T2, params.max_distance)
+        reports[lv]["fit_cost_mm"] = {"coarse": cost_coarse * 1e3, "chain": cost_chain * 1e3}
+        if cost_chain < cost_coarse:
+            poses[lv], reports[lv] = T2, {**report2, **reports[lv], "restarted_from_chain": True}
     return poses, reports
 
 
@@ -392,7 +421,9 @@ def register(
 
     clock = time.perf_counter()
     kin0 = initial_model(model, direction, params.max_bend.get(direction, np.radians(20.0)))
-    s, x6, coarse_report = coarse_align(kin0, seen, by_level, params.coarse, initial_offset)
+    s, x6, coarse_report = coarse_align(
+        kin0, seen, by_level, params.coarse, initial_offset, cloud.points[cloud.labels == UNLABELLED]
+    )
     coarse = kinematic_poses(kin0, s, x6)
     cloud, moved = relabel(
         cloud, model.levels, targets, coarse, params.relabel_margin, params.assign_distance

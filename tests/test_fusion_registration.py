@@ -93,3 +93,61 @@ def test_cloud_files_round_trip(tmp_path) -> None:
     back = load_cloud(write_ply(PerceptionCloud(cloud.points, labels), tmp_path / "p.ply"))
     np.testing.assert_allclose(back.points, cloud.points, atol=1e-6)
     np.testing.assert_array_equal(back.labels, cloud.labels)
+
+
+def test_coarse_alignment_does_not_trust_labels_a_level_off() -> None:
+    """Perception labels a sweep from the neutral model; at a large bend the driver's bone gets its
+    neighbour's label. Matching each point to the nearest posed vertebra does not care."""
+    from spinemotion.fusion import simulated as sim
+    from spinemotion.fusion.evaluation import score
+
+    settings = EvalSettings(anatomy=ANATOMY, seeds=[4], directions=["flexion"], noise="realistic")
+    _, _, world = registration_trial(settings, 4, "flexion")
+    cloud = sim.simulate_sweep(
+        world["phantom"], world["poses_P"], world["rig"], world["perturbation"], np.random.default_rng(1)
+    )
+    labels = cloud.labels.copy()
+    labels[labels == 1] = 2  # the driver's bone labelled as the level below
+    shifted = LabelledCloud(cloud.points, labels)
+
+    def median_error_mm(matching: str) -> float:
+        params = RegistrationParams()
+        params.coarse.matching = matching
+        result = register(
+            world["model"], shifted, "flexion", params, initial_offset=world["perturbation"].T_coarse_offset
+        )
+        errors = score(world["phantom"], world["rig"], world["poses_P"], world["model"], result.poses)
+        return float(np.median(np.concatenate(list(errors.values())))) * 1e3
+
+    nearest, by_labels = median_error_mm("nearest"), median_error_mm("labels")
+    assert nearest < 1.0
+    assert by_labels > 3 * nearest  # measured: 0.16 vs 2.07 mm
+
+
+def test_icp_does_not_slide_along_directions_the_points_barely_pin() -> None:
+    """A slightly tapered ridge (a spinous process seen over a few frames) pins the slide along
+    itself only through the taper: the least-squares step fits noise there and slides; the
+    degeneracy-aware step leaves that direction at the start (the coarse, whole-chain estimate)."""
+    from spinemotion.fusion.icp import SurfaceTarget, constrained_icp
+
+    rng = np.random.default_rng(0)
+
+    def ridge(count: int) -> tuple[np.ndarray, np.ndarray]:
+        x = rng.uniform(-10e-3, 10e-3, count)
+        angle = rng.uniform(-1.0, 1.0, count)  # the upper part, as a probe from above sees it
+        taper = 0.02
+        radius = 4e-3 + taper * x
+        normals = np.column_stack([-taper * np.ones(count), np.sin(angle), np.cos(angle)])
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        return np.column_stack([x, radius * np.sin(angle), radius * np.cos(angle)]), normals
+
+    target = SurfaceTarget(*ridge(20000))
+    points, normals = ridge(150)
+    cloud = points + normals * rng.normal(0.0, 0.4e-3, (150, 1))
+    u, v = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
+    slide = {}
+    for ratio in (0.0, IcpParams().degeneracy_ratio):
+        T, _ = constrained_icp(target, cloud, np.eye(4), u, v, IcpParams(degeneracy_ratio=ratio))
+        slide[ratio] = abs(float(T[0, 3]))
+    assert slide[IcpParams().degeneracy_ratio] < 0.2e-3, slide
+    assert slide[0.0] > 0.5e-3, slide
