@@ -9,6 +9,8 @@ most the chunk it was filling.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import logging
 import queue
 import threading
@@ -36,6 +38,12 @@ FOXGLOVE_TOPIC = "/foxglove"
 
 class RecordingError(SpinemotionError):
     """A recording cannot be written or read (path, disk, corrupt file)."""
+
+
+def os_cause(err: OSError) -> str:
+    """'No space left on device (ENOSPC)': the cause an operator can act on, with its errno name."""
+    name = errno.errorcode.get(err.errno or 0)
+    return f"{err.strerror or err}" + (f" ({name})" if name else "")
 
 
 def unused_path(path: Path) -> Path:
@@ -82,13 +90,22 @@ class McapSink:
 
     def __init__(self, path: Path, chunk_size: int = CHUNK_SIZE) -> None:
         self.path = unused_path(path)
+        # mkdir reports a file in the way as EEXIST ("File exists"): name the file instead
+        blocker = next((p for p in self.path.parents if p.exists() and not p.is_dir()), None)
+        if blocker is not None:
+            raise RecordingError(f"{self.path}: cannot open for recording: {blocker} is a file, not a folder")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = _WriteThrough(open(self.path, "xb"))  # noqa: SIM115  (closed in close())
         except OSError as err:
-            raise RecordingError(f"{self.path}: cannot open for recording: {err.strerror or err}") from err
+            raise RecordingError(f"{self.path}: cannot open for recording: {os_cause(err)}") from err
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile="protobuf", library="spinemotion")
+        try:
+            self._writer.start(profile="protobuf", library="spinemotion")
+        except OSError as err:
+            with contextlib.suppress(OSError):
+                self._file.close()
+            raise RecordingError(f"{self.path}: cannot write the header: {os_cause(err)}") from err
         self._schemas: dict[str | None, int] = {}
         self._channels: dict[str, int] = {}
         self.messages = 0
@@ -122,10 +139,15 @@ class McapSink:
         self.messages += 1
 
     def close(self) -> None:
+        """Writes the summary and closes; RecordingError (the file closed all the same) when the disk
+        refuses the last chunk or the summary."""
         try:
             self._writer.finish()
+        except OSError as err:
+            raise RecordingError(f"{self.path}: cannot finish the recording: {os_cause(err)}") from err
         finally:
-            self._file.close()
+            with contextlib.suppress(OSError):  # a full disk refuses the buffered rest too
+                self._file.close()
 
 
 class Recorder:
@@ -141,9 +163,11 @@ class Recorder:
         self.sink = McapSink(path)
         self.key_expr = key_expr or bus.keys.all()
         self.foxglove = foxglove
-        self.dropped = 0
+        self.dropped = 0             # the queue was full (the disk slower than the bus)
         self.write_errors = 0
+        self.dropped_after_error = 0  # not written: the file stopped taking writes
         self.view_errors = 0
+        self.error: str | None = None  # why the recording stopped, naming the file and the cause
         self._keys = bus.keys
         self._queue: queue.Queue[RawSample | None] = queue.Queue(maxsize=max_queue)
         self._thread = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
@@ -158,14 +182,30 @@ class Recorder:
 
     def _drain(self) -> None:
         while (sample := self._queue.get()) is not None:
+            if self.error is not None:
+                self.dropped_after_error += 1
+                continue
             try:
                 self.sink.write(sample)
                 if self.foxglove:
                     self._write_view(sample)
             except (OSError, ValueError) as err:
-                self.write_errors += 1
-                if self.write_errors == 1:
-                    log.error("%s: cannot write to the recording: %s", self.sink.path, err)
+                self._failed(err)
+
+    def _failed(self, err: Exception) -> None:
+        """The first failed write ends the recording: a chunk torn by a full disk cannot be continued
+        (the writer would append after the tear), and what came before stays recoverable."""
+        self.write_errors += 1
+        cause = os_cause(err) if isinstance(err, OSError) else f"{type(err).__name__}: {err}"
+        self.error = (f"{self.sink.path}: write failed after {self.sink.messages} messages: {cause}; "
+                      "recording stopped (later samples are dropped and counted), "
+                      "`spinemotion recover` reads what was written")
+        log.error("%s", self.error)
+
+    def counters(self) -> dict[str, int]:
+        """For the recorder node's health."""
+        return {"recorded": self.sink.messages, "dropped": self.dropped, "write_errors": self.write_errors,
+                "dropped_after_error": self.dropped_after_error, "view_errors": self.view_errors}
 
     def _write_view(self, sample: RawSample) -> None:
         try:
@@ -184,10 +224,17 @@ class Recorder:
         return self.sink.messages
 
     def close(self) -> None:
+        """Stops and finishes the file; after a write error the torn file is left as it is (closing
+        never raises: the error is in `error` and the counters)."""
         self._sub.undeclare()  # type: ignore[attr-defined]
         self._queue.put(None)
         self._thread.join(timeout=10.0)
-        self.sink.close()
+        try:
+            self.sink.close()
+        except RecordingError as err:
+            self.write_errors += 1
+            self.error = self.error or str(err)
+            log.error("%s", err)
 
 
 @dataclass
@@ -309,11 +356,31 @@ def run_node(config: RigConfig, name: str, stop: threading.Event) -> None:
 
     args = config.node(name).args if any(n.name == name for n in config.nodes) else {}
     out = Path(args.get("out", "runs/session.mcap"))
-    with NodeRuntime(config, name) as runtime:
-        recorder = Recorder(runtime.bus, out, args.get("keys"))
+    holder: list[Recorder] = []
+    open_errors = [0]
+
+    def counters() -> dict[str, int]:
+        return {**(holder[0].counters() if holder else {}), "open_errors": open_errors[0]}
+
+    with NodeRuntime(config, name, counters) as runtime:
+        try:
+            holder.append(Recorder(runtime.bus, out, args.get("keys")))
+        except RecordingError as err:
+            # The session goes on without a recording: the node stays up and its health says why
+            # (exiting would only have the launcher restart it into the same error).
+            open_errors[0] += 1
+            runtime.status, runtime.message = "error", str(err)
+            log.error("%s: %s", name, err)
+            stop.wait()
+            return
+        recorder = holder[0]
         runtime.status = "ok"
         try:
-            stop.wait()
+            while not stop.wait(0.2):
+                if recorder.error is not None and runtime.status != "error":
+                    runtime.status, runtime.message = "error", recorder.error
         finally:
             recorder.close()
+            if recorder.error is not None:
+                runtime.status, runtime.message = "error", recorder.error
             log.info("%s: %d messages in %s", name, recorder.messages, recorder.sink.path)
