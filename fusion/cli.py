@@ -73,6 +73,12 @@ def _settings(
     )
 
 
+def _configured_flow() -> str:
+    from spinemotion.config import PerceptionConfig
+
+    return PerceptionConfig().flow
+
+
 ANATOMY = typer.Option(
     "procedural", "--anatomy", help="procedural (default) or a folder of L*.ply meshes (mm)"
 )
@@ -88,7 +94,9 @@ PATH = typer.Option(
 SEGMENTER = typer.Option(
     "unet", "--segmenter", help="e2e path: unet (falls back to classical without a model)"
 )
-FLOW = typer.Option("raft", "--flow", help="e2e motion: raft (falls back to dis without a model) or dis")
+FLOW = typer.Option(
+    None, "--flow", help="e2e motion: raft or dis (default: the perception config's, dis)"
+)
 MODEL_SOURCE = typer.Option(
     "mesh", "--model-source", help="mesh (the phantom's meshes) or cbct (simulated CBCT, extracted)"
 )
@@ -187,8 +195,12 @@ def register(groups) -> None:
         path: str = PATH,
         model_source: str = MODEL_SOURCE,
         segmenter: str = SEGMENTER,
-        flow: str = FLOW,
+        flow: str | None = FLOW,
         fractions: str = typer.Option("0.3,0.6,0.85", "--fractions", help="intermediate bends"),
+        frame_rate_hz: float = typer.Option(30.0, "--frame-rate", help="live frames per second"),
+        bend_duration_s: float = typer.Option(
+            2.0, "--bend-duration", help="s from neutral to the bend (frames = 1.5 x rate x duration)"
+        ),
         params_file: Path | None = typer.Option(None, "--params"),
         json_out: Path | None = JSON_OUT,
     ) -> None:
@@ -205,8 +217,10 @@ def register(groups) -> None:
             path,
             model_source,
             segmenter=segmenter,
-            flow=flow,
+            flow=flow or _configured_flow(),
             fractions=[float(f) for f in parse_list(fractions)],
+            frame_rate_hz=frame_rate_hz,
+            bend_duration_s=bend_duration_s,
         )
         result = run_motion(settings, load_params(params_file))
         sys.stderr.write(paper_table(result) + "\n")

@@ -59,7 +59,7 @@ class EvalSettings(BaseModel):
     noise: str = "realistic"
     path: str = Field("direct", pattern="^(direct|e2e)$")
     segmenter: str = Field("unet", pattern="^(unet|classical)$")  # e2e path only
-    flow: str = Field("raft", pattern="^(raft|dis)$")  # e2e path only
+    flow: str = Field("dis", pattern="^(raft|dis)$")  # e2e path only; perception's configured default
     model_source: str = Field("mesh", pattern="^(cbct|mesh)$")  # the phantom's meshes, or a simulated CBCT
     cbct_spacing_m: float = Field(1.0e-3, gt=0)
     fractions: list[float] = Field(default_factory=lambda: [0.3, 0.6, 0.85])  # motion: intermediate bends
