@@ -60,19 +60,37 @@ def register(groups) -> None:
     def bench_pipeline(
         json_out: Path | None = typer.Option(None, "--json", help="Also write the result here."),
         config: Path | None = typer.Option(None, "--config",
-                                           help="A running demo's rig.yaml: measure its live tracking. "
-                                                "Without it: run a one-direction demo and measure it."),
+                                           help="A running demo's rig.yaml: measure its live tracking."),
+        source: Path = typer.Option(Path("runs/demo"), "--source",
+                                    help="A finished demo run (calibration, model, registration): live "
+                                         "tracking through a fresh graph with them. Missing: a "
+                                         "one-direction demo runs first."),
         duration_s: float = typer.Option(20.0, "--duration", help="Seconds of live tracking measured."),
-        out: Path = typer.Option(Path("runs/bench-pipeline"), "--out", help="Folder of the demo run."),
+        out: Path = typer.Option(Path("runs/bench-pipeline"), "--out", help="Folder of the run."),
     ) -> None:
-        """Frame (grabber stamp) -> vertebra poses published: latency p50/p95, tracking rate, drops."""
+        """Frame (grabber stamp) -> vertebra poses published: latency p50/p95 per stage, rate, drops."""
+        import os
+
         from spinemotion.benchio import emit
         from spinemotion.config import load_config
         from spinemotion.control.demo import DemoOptions, measure_pipeline, run_demo
+        from spinemotion.control.live import LiveOptions, run_live
 
+        load_before = os.getloadavg()
         if config is not None:
             figures = measure_pipeline(load_config(config), duration_s)
             result = {"source": f"running graph ({config})", **figures}
+        elif (source / "rig.yaml").exists():
+            opts = LiveOptions(source=source, out=out, duration_s=duration_s, rig="benchpipeline",
+                               rss_period_s=2.0)
+            live = run_live(opts, lambda msg: typer.echo(msg, err=True))
+            keep = ("frame_to_pose_latency_p50_ms", "frame_to_pose_latency_p95_ms",
+                    "frame_to_pose_latency_p99_ms", "frame_to_pose_latency_max_ms", "tracking_hz",
+                    "us_frame_hz", "frames", "poses",
+                    "frames_not_tracked", "frames_not_tracked_fraction", "stages_ms", "counters", "accuracy",
+                    "scan", "graph_stop_s", "exit_codes", "rss")
+            result = {"source": f"live tracking through the node graph with {source}'s calibration, model "
+                                f"and registration ({duration_s:g} s)", **{k: live.get(k) for k in keep}}
         else:
             run = run_demo(DemoOptions(out=out, directions=["left_lateral"], tracking_duration_s=duration_s,
                                        free_ports=True, rig="benchpipeline"))
@@ -82,6 +100,62 @@ def register(groups) -> None:
             result = {"source": f"demo run in {out} (live tracking, {duration_s:g} s)",
                       **{k: tracking.get(k) for k in keys}, "scan": run.results.get("scan", {}).get("status")}
         result["goal"] = "p95 <= 50 ms, tracking at the 30 Hz frame rate without drops"
+        hz = result.get("tracking_hz") or 0.0
+        p95 = result.get("frame_to_pose_latency_p95_ms")
+        result["goal_met"] = bool(p95 is not None and p95 <= 50.0 and hz >= 29.0
+                                  and not result.get("frames_not_tracked"))
+        result["load_average"] = {"before": [round(x, 2) for x in load_before],
+                                  "after": [round(x, 2) for x in os.getloadavg()]}
+        emit(result, json_out)
+        scan = result.get("scan")
+        if (scan.get("status") if isinstance(scan, dict) else scan) not in (None, "done"):
+            raise typer.Exit(1)
+
+    @groups.bench.command("soak")
+    def bench_soak(
+        minutes: float = typer.Option(30.0, "--minutes", help="Minutes of live tracking."),
+        json_out: Path | None = typer.Option(None, "--json", help="Also write the result here."),
+        source: Path = typer.Option(Path("runs/demo"), "--source",
+                                    help="A finished demo run: its calibration, model and registration."),
+        out: Path = typer.Option(Path("runs/soak"), "--out", help="Folder of the run (logs, MCAP)."),
+        record: bool = typer.Option(True, "--record/--no-record", help="Run the recorder node, as the demo."),
+    ) -> None:
+        """The demo's live tracking for N minutes: per-node memory growth, FRI late fraction, frame drops,
+        latency p99 per minute. Goals: growth <= 20 MB per node, late fraction <= 0.001, no drops."""
+        import os
+
+        from spinemotion.benchio import emit
+        from spinemotion.control.live import LiveOptions, run_live
+
+        load_before = os.getloadavg()
+        period = min(10.0, max(1.0, minutes * 60.0 / 20.0))
+        opts = LiveOptions(source=source, out=out, duration_s=minutes * 60.0, rig="soak", record=record,
+                           rss_period_s=period)
+        live = run_live(opts, lambda msg: typer.echo(msg, err=True))
+        growth = {n: r["growth_mb"] for n, r in live["rss"].items()}
+        drops = {"grabber_lost": live["counters"]["us"]["us_dropped"],
+                 "perception_skipped": live["counters"]["perception"]["skipped_frames"],
+                 "fusion_skipped_motions": live["counters"]["fusion"]["skipped_motions"],
+                 "frames_not_tracked": live["frames_not_tracked"]}
+        result = {
+            "minutes": minutes, "source": str(source),
+            "memory": live["rss"], "max_growth_mb": max(growth.values()) if growth else None,
+            "fri_late_fraction": live["fri_late_fraction"], "fri_lost_fraction": live["fri_lost_fraction"],
+            "fri": live["counters"]["robot"], "drops": drops,
+            "tracking_hz": live["tracking_hz"], "us_frame_hz": live["us_frame_hz"],
+            "frame_to_pose_latency_p99_ms": live["frame_to_pose_latency_p99_ms"],
+            "per_minute": live["per_minute"], "accuracy": live.get("accuracy"), "scan": live["scan"],
+            "graph_stop_s": live["graph_stop_s"], "exit_codes": live["exit_codes"],
+        }
+        late = result["fri_late_fraction"]
+        result["goals"] = {"memory_growth_mb_max": 20.0, "fri_late_fraction_max": 0.001, "frame_drops": 0}
+        result["goals_met"] = {
+            "memory": bool(growth) and max(growth.values()) <= 20.0,
+            "fri_late": late is not None and late <= 0.001,
+            "no_frame_drops": all(v == 0 for v in drops.values()),
+        }
+        result["load_average"] = {"before": [round(x, 2) for x in load_before],
+                                  "after": [round(x, 2) for x in os.getloadavg()]}
         emit(result, json_out)
 
 

@@ -1,0 +1,363 @@
+"""Live tracking on its own, through the node graph, measured: `bench pipeline` and `bench soak`.
+
+Both need the demo's live tracking (probe held on L1 while the emulated phantom bends back and forth,
+frames -> perception -> fusion -> `fusion/vertebrae`) but not the scan before it: a finished demo run
+(DIR with calibration/, the CBCT model and scan/registration_<direction>.json, e.g. runs/demo) holds
+everything live tracking needs. `run_live` takes that run's calibration, model and registration,
+starts the whole graph of a demo (emulators, drivers, recorder, perception, fusion) on fresh loopback
+ports, runs the protocol's live-tracking steps for the requested time and measures while it runs:
+
+- latency per stage, from stamps along the way: the grabber's frame stamp, the frame's arrival in
+  another process (`us/frame`), perception's motion (`perception/l1_motion`), fusion's poses
+  (`fusion/vertebrae`, published time) -- arrivals are taken in this process, one bus hop after the
+  publisher;
+- rates and drops: frames the grabber sent, motions, poses; frames skipped by perception and motions
+  skipped by fusion (their health counters), frames the grabber lost (us health);
+- per node (soak): RSS from /proc at intervals, FRI late fraction from the robot node's health.
+
+The tracking accuracy is scored as the demo does (`control.demo.score_tracking`, the simulator's truth
+used for the metric only).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from spinemotion.errors import ConfigError, SpinemotionError
+
+NODE_HEALTH_KEYS = {  # node -> health counters the figures read
+    "us": ("us_frames", "us_dropped"),
+    "perception": ("received_frames", "skipped_frames", "frames", "track_steps", "track_invalid"),
+    "fusion": ("motions", "skipped_motions", "bad_messages"),
+    "robot": ("replies", "late_replies", "lost_packets", "timeouts", "cycles"),
+}
+
+
+@dataclass
+class LiveOptions:
+    """What a live-tracking run varies."""
+
+    source: Path = Path("runs/demo")     # a finished demo run: calibration, model, registration
+    out: Path = Path("runs/live")
+    duration_s: float = 20.0
+    rig: str = "live"
+    record: bool = True                  # the recorder node writes DIR/session.mcap, as in the demo
+    rss_period_s: float = 10.0
+    up_timeout_s: float = 300.0
+
+
+@dataclass
+class LiveMeter:
+    """Everything heard on the bus during the run, with this process's arrival times (bounded lists)."""
+
+    MAX = 400_000
+    frames: list[tuple[int, int, int]] = field(default_factory=list)    # stamp, arrival, counter
+    motions: list[tuple[int, int, int]] = field(default_factory=list)   # frame stamp, arrival, counter
+    poses: list[tuple[int, int, int]] = field(default_factory=list)     # frame stamp, published, arrival
+    bends: list[tuple[int, int]] = field(default_factory=list)          # frame stamp, counter
+    health: dict[str, list[tuple[int, int, dict]]] = field(default_factory=dict)  # node -> (t, rss, counters)
+
+    def _keep(self, items: list, item) -> None:
+        if len(items) < self.MAX:
+            items.append(item)
+
+    def subscribe(self, bus, rig: str) -> list:
+        from spinemotion.msgs import BendState, NodeHealth, RegionMotion, UsFrame, VertebraPoses
+
+        def on_frame(m) -> None:
+            self._keep(self.frames, (int(m.stamp_ns), time.time_ns(), int(m.frame_counter)))
+
+        def on_motion(m) -> None:
+            self._keep(self.motions, (int(m.stamp_ns), time.time_ns(), int(m.frame_counter)))
+
+        def on_poses(m) -> None:
+            if m.published_ns > m.stamp_ns:  # tracked (not the neutral model fusion shares at start)
+                self._keep(self.poses, (int(m.stamp_ns), int(m.published_ns), time.time_ns()))
+
+        def on_health(m) -> None:
+            rows = self.health.setdefault(m.node, [])
+            if len(rows) < 10_000:
+                rows.append((int(m.stamp_ns), int(m.rss_bytes), dict(m.counters)))
+
+        return [
+            bus.subscriber("us/frame", UsFrame, on_frame),
+            bus.subscriber("perception/l1_motion", RegionMotion, on_motion),
+            bus.subscriber("fusion/vertebrae", VertebraPoses, on_poses),
+            bus.subscriber("fusion/bend", BendState, lambda m: self._keep(
+                self.bends, (int(m.stamp_ns), int(m.frame_counter)))),
+            bus.subscriber(f"spinemotion/{rig}/*/health", NodeHealth, on_health),
+        ]
+
+
+# -- the run -------------------------------------------------------------------------------------------
+
+def live_config(opts: LiveOptions, out: Path):
+    """The demo's rig config for this run, with the source run's calibration, model and registration."""
+    from spinemotion.config import load_config
+    from spinemotion.control.demo import DemoOptions, derived_config
+
+    source = Path(opts.source).resolve()
+    try:
+        src = load_config(source / "rig.yaml")
+    except (OSError, SpinemotionError) as err:
+        raise ConfigError(f"{source}: not a finished demo run (rig.yaml): {err}") from err
+    direction = src.fusion.track_direction
+    registration = source / "scan" / f"registration_{direction}.json"
+    model = Path(src.scan.model) if src.scan.model is not None else source / "model"
+    missing = [p for p in (registration, model / "frames.json") if not p.exists()]
+    missing += [name for name in ("T_C_O", "T_O_R", "T_F_U") if getattr(src.calibration, name) is None]
+    if missing:
+        raise ConfigError(f"{source}: a finished demo run needs {', '.join(map(str, missing))}")
+    config = derived_config(DemoOptions(out=out, anatomy=src.phantom.anatomy, seed=src.phantom.seed,
+                                        directions=[direction], tracking_duration_s=opts.duration_s,
+                                        rig=opts.rig, free_ports=True), out)
+    if not opts.record:
+        config.nodes = [spec for spec in config.nodes if spec.name != "recorder"]
+    (out / "calibration").mkdir(parents=True, exist_ok=True)
+    for name in ("T_C_O", "T_O_R", "T_F_U"):
+        path = out / "calibration" / f"{name}.json"
+        shutil.copyfile(getattr(src.calibration, name), path)
+        setattr(config.calibration, name, path)
+    (out / "scan").mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(registration, out / "scan" / registration.name)
+    config.scan.model = config.fusion.model_dir = model
+    config.fusion.registrations = {direction: out / "scan" / registration.name}
+    return config
+
+
+def live_steps() -> list:
+    """The protocol's steps that live tracking needs: the rig ready, the model, neutral, the hold."""
+    from spinemotion.control.demo import EnsureCommanding
+    from spinemotion.control.steps import BendPhantom, CalibrationCheck, LiveTracking, LoadModel
+
+    return [CalibrationCheck(), LoadModel(), BendPhantom("neutral"), EnsureCommanding("live_tracking"),
+            LiveTracking()]
+
+
+def run_live(opts: LiveOptions, progress: Callable[[str], None] | None = None,
+             stop: threading.Event | None = None) -> dict:
+    """Runs live tracking through the graph; returns the measured figures (also DIR/live.json)."""
+    from spinemotion.bus import Bus
+    from spinemotion.control.demo import Collector, DemoRun, score_tracking, write_config
+    from spinemotion.control.protocol import run_scan
+    from spinemotion.launch import Launcher
+
+    say = progress or (lambda _msg: None)
+    stop = stop or threading.Event()
+    out = Path(opts.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "session.mcap").unlink(missing_ok=True)
+    config = live_config(opts, out)
+    run = DemoRun(out, config, out / "rig.yaml")
+    write_config(run)
+    meter, rss = LiveMeter(), RssSampler()
+    launcher = bus = collector = None
+    summary: dict = {}
+    subs: list = []
+    started = time.monotonic()
+    try:
+        say("starting the node graph")
+        launcher = Launcher(config, run.config_path, log_dir=out / "logs")
+        launcher.start()
+        launcher.wait_until_up(opts.up_timeout_s)
+        bus = Bus.from_config(config, "live_meter")
+        collector = Collector(bus, config.rig)
+        subs = meter.subscribe(bus, config.rig)
+        rss.start({name: node.process.pid for name, node in launcher.nodes.items()}, opts.rss_period_s)
+        say(f"graph up after {time.monotonic() - started:.0f} s; live tracking for {opts.duration_s:g} s")
+        summary = run_scan(config, stop, live_steps(), out / "scan", bus)
+    finally:
+        rss.stop()
+        for sub in subs:
+            sub.undeclare()
+        if collector is not None:
+            collector.close()
+        if bus is not None:
+            bus.close()
+        stop_started = time.monotonic()
+        exit_codes = launcher.stop() if launcher is not None else {}
+        stop_s = time.monotonic() - stop_started
+    say("scoring")
+    from spinemotion.control.demo import _window
+
+    window = _window(collector, "live_tracking") if collector is not None else None
+    result = {
+        "scan": {k: summary.get(k) for k in ("status", "message", "trip_reason", "warnings")},
+        "source": str(Path(opts.source).resolve()), "duration_s": opts.duration_s,
+        "exit_codes": exit_codes, "graph_stop_s": round(stop_s, 2),
+        **live_figures(meter, window),
+        "rss": rss.figures(window),
+    }
+    try:
+        tracking = score_tracking(run, collector) if collector is not None else {}
+        result["accuracy"] = {k: tracking[k] for k in ("overall", "per_vertebra", "error") if k in tracking}
+    except (SpinemotionError, OSError, KeyError, ValueError) as err:
+        result["accuracy"] = {"error": f"{type(err).__name__}: {err}"}
+    (out / "live.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
+    return result
+
+
+# -- the figures -----------------------------------------------------------------------------------------
+
+def _percentiles(values_ms: np.ndarray, qs=(50, 95, 99)) -> dict[str, float | None]:
+    if len(values_ms) == 0:
+        return {f"p{q}_ms": None for q in qs} | {"max_ms": None}
+    return {f"p{q}_ms": round(float(np.percentile(values_ms, q)), 2) for q in qs} | {
+        "max_ms": round(float(values_ms.max()), 2)}
+
+
+def _delay_ms(rows: np.ndarray) -> np.ndarray:
+    """Arrival minus stamp of (stamp, arrival, ...) rows, ms."""
+    return (rows[:, 1] - rows[:, 0]) * 1e-6 if len(rows) else np.array([])
+
+
+def _in(rows: list[tuple], window: tuple[int, int] | None) -> np.ndarray:
+    a = np.array(rows, dtype=np.int64).reshape(-1, len(rows[0]) if rows else 1)
+    if window is None or len(a) == 0:
+        return a
+    return a[(a[:, 0] >= window[0]) & (a[:, 0] <= window[1])]
+
+
+def _counter_delta(meter: LiveMeter, node: str, key: str, window: tuple[int, int] | None) -> int | None:
+    samples = [(t, c[key]) for t, _, c in meter.health.get(node, []) if key in c]
+    if window is not None:
+        inside = [s for s in samples if window[0] <= s[0] <= window[1] + int(1.5e9)]
+        samples = inside or samples
+    return int(samples[-1][1] - samples[0][1]) if len(samples) >= 2 else None
+
+
+def live_figures(meter: LiveMeter, window: tuple[int, int] | None) -> dict:
+    """Latency per stage, rates and drops over the live-tracking window (frame stamps inside it)."""
+    frames, motions, poses = _in(meter.frames, window), _in(meter.motions, window), _in(meter.poses, window)
+    bends = _in(meter.bends, window)
+    span_s = (window[1] - window[0]) * 1e-9 if window else 0.0
+    out: dict = {"window_s": round(span_s, 2), "frames": len(frames), "motions": len(motions),
+                 "poses": len(poses)}
+    total_ms = (poses[:, 1] - poses[:, 0]) * 1e-6 if len(poses) else np.array([])
+    out["frame_to_pose_latency_p50_ms"] = _percentiles(total_ms)["p50_ms"]
+    out["frame_to_pose_latency_p95_ms"] = _percentiles(total_ms)["p95_ms"]
+    out["frame_to_pose_latency_p99_ms"] = _percentiles(total_ms)["p99_ms"]
+    out["frame_to_pose_latency_max_ms"] = _percentiles(total_ms)["max_ms"]
+    if len(poses) >= 2:
+        out["tracking_hz"] = round(float((len(poses) - 1) / ((poses[-1, 0] - poses[0, 0]) * 1e-9)), 2)
+    else:
+        out["tracking_hz"] = 0.0
+    out["us_frame_hz"] = round(len(frames) / span_s, 2) if span_s > 0 else None
+    out["stages_ms"] = {  # arrivals in this process: each includes one more bus hop
+        "grabber_to_bus": _percentiles(_delay_ms(frames)),
+        "frame_to_motion": _percentiles(_delay_ms(motions)),
+        "frame_to_poses_published": _percentiles(total_ms),
+    }
+    gaps = np.diff(bends[:, 1]) if len(bends) > 1 else np.array([])
+    out["frames_not_tracked"] = int(np.sum(np.clip(gaps - 1, 0, None))) if len(gaps) else None
+    span_frames = int(bends[-1, 1] - bends[0, 1]) if len(gaps) else 0
+    out["frames_not_tracked_fraction"] = (round(out["frames_not_tracked"] / max(1, span_frames), 4)
+                                          if len(gaps) else None)
+    out["counters"] = {node: {k: _counter_delta(meter, node, k, window) for k in keys}
+                       for node, keys in NODE_HEALTH_KEYS.items()}
+    robot = out["counters"]["robot"]
+    if robot.get("replies"):
+        out["fri_late_fraction"] = round(robot["late_replies"] / robot["replies"], 6)
+        out["fri_lost_fraction"] = round(robot["lost_packets"] / robot["replies"], 6)
+    else:
+        out["fri_late_fraction"] = out["fri_lost_fraction"] = None
+    out["per_minute"] = per_minute(poses, frames)
+    return out
+
+
+def per_minute(poses: np.ndarray, frames: np.ndarray) -> list[dict]:
+    """Latency p99 and rates per minute of the run (by frame stamp)."""
+    if len(poses) == 0:
+        return []
+    t0 = poses[0, 0]
+    rows = []
+    for k in range(int((poses[-1, 0] - t0) // 60e9) + 1):
+        lo, hi = t0 + int(k * 60e9), t0 + int((k + 1) * 60e9)
+        p = poses[(poses[:, 0] >= lo) & (poses[:, 0] < hi)]
+        f = frames[(frames[:, 0] >= lo) & (frames[:, 0] < hi)] if len(frames) else frames
+        span = min(60.0, (min(hi, poses[-1, 0]) - lo) * 1e-9) or 1.0
+        lat = (p[:, 1] - p[:, 0]) * 1e-6
+        rows.append({"minute": k, "poses": len(p), "tracking_hz": round(len(p) / span, 2),
+                     "us_frame_hz": round(len(f) / span, 2),
+                     "latency_p50_ms": round(float(np.percentile(lat, 50)), 2) if len(lat) else None,
+                     "latency_p99_ms": round(float(np.percentile(lat, 99)), 2) if len(lat) else None})
+    return rows
+
+
+class RssSampler:
+    """Resident memory and CPU time of every node process from /proc at a fixed period (own thread)."""
+
+    def __init__(self) -> None:
+        self.samples: dict[str, list[tuple[int, int, int]]] = {}  # node -> (time ns, rss bytes, cpu ns)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self, pids: dict[str, int], period_s: float) -> None:
+        def loop() -> None:
+            while True:
+                now = time.time_ns()
+                for name, pid in pids.items():
+                    rss, cpu = proc_rss_bytes(pid), proc_cpu_ns(pid)
+                    rows = self.samples.setdefault(name, [])
+                    if rss is not None and cpu is not None and len(rows) < 100_000:
+                        rows.append((now, rss, cpu))
+                if self._stop.wait(period_s):
+                    return
+
+        self._thread = threading.Thread(target=loop, name="rss-sampler", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+    def figures(self, window: tuple[int, int] | None) -> dict[str, dict]:
+        """Per node: RSS at the start and end of the window, growth, the fitted slope per minute, and
+        the CPU the node used over the window (percent of one core)."""
+        out = {}
+        for name, samples in self.samples.items():
+            a = np.array(samples, dtype=np.int64)
+            if window is not None:
+                inside = a[(a[:, 0] >= window[0]) & (a[:, 0] <= window[1])]
+                a = inside if len(inside) >= 2 else a
+            if len(a) < 2:
+                continue
+            minutes = (a[:, 0] - a[0, 0]) / 60e9
+            slope = float(np.polyfit(minutes, a[:, 1] / 2**20, 1)[0]) if minutes[-1] > 0 else 0.0
+            out[name] = {"start_mb": round(a[0, 1] / 2**20, 1), "end_mb": round(a[-1, 1] / 2**20, 1),
+                         "growth_mb": round((a[-1, 1] - a[0, 1]) / 2**20, 1),
+                         "slope_mb_per_min": round(slope, 3), "samples": len(a),
+                         "cpu_percent": round(100.0 * (a[-1, 2] - a[0, 2]) / max(1, a[-1, 0] - a[0, 0]), 1)}
+        return out
+
+
+def proc_cpu_ns(pid: int) -> int | None:
+    """User + system CPU time of a process from /proc/<pid>/stat; None once it has gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            fields = stat.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def proc_rss_bytes(pid: int) -> int | None:
+    """VmRSS of a process from /proc/<pid>/status; None once it has gone."""
+    try:
+        with open(f"/proc/{pid}/status") as status:
+            for line in status:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        return None
+    return None

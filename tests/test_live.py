@@ -1,0 +1,55 @@
+"""The live-tracking meter behind `bench pipeline` and `bench soak`: figures from stamped messages and
+per-node /proc samples (the graph run itself is tested in tests/test_demo.py, on the short demo)."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from spinemotion.control.live import LiveMeter, RssSampler, live_figures, proc_cpu_ns, proc_rss_bytes
+
+MS = 1_000_000
+
+
+def test_figures_from_stamps_counters_and_gaps() -> None:
+    meter, t0 = LiveMeter(), 1_000_000 * 10**9
+    for i in range(0, 300):  # 10 s of frames at 30 Hz; every third frame tracked, 40 ms after its stamp
+        stamp = t0 + i * 33 * MS
+        meter.frames.append((stamp, stamp + 2 * MS, i))
+        if i % 3 == 0:
+            meter.motions.append((stamp, stamp + 30 * MS, i))
+            meter.poses.append((stamp, stamp + 40 * MS, stamp + 41 * MS))
+            meter.bends.append((stamp, i))
+    for k, (late, replies) in enumerate([(0, 0), (1, 2000)]):
+        meter.health.setdefault("robot", []).append((t0 + k * 9 * 10**9, 0, {
+            "replies": replies, "late_replies": late, "lost_packets": 0, "timeouts": 0, "cycles": replies}))
+    out = live_figures(meter, (t0, t0 + 299 * 33 * MS))
+    assert out["frame_to_pose_latency_p50_ms"] == pytest.approx(40.0)
+    assert out["stages_ms"]["grabber_to_bus"]["p95_ms"] == pytest.approx(2.0)
+    assert out["tracking_hz"] == pytest.approx(1000 / 99, rel=0.02)
+    assert out["frames_not_tracked"] == 2 * 99
+    assert out["frames_not_tracked_fraction"] == pytest.approx(2 / 3, rel=0.01)
+    assert out["fri_late_fraction"] == pytest.approx(1 / 2000)
+    assert out["counters"]["us"]["us_dropped"] is None  # no us health heard: unknown, not zero
+    assert out["per_minute"][0]["poses"] == 100
+
+
+def test_proc_samples_of_a_live_process_and_its_figures() -> None:
+    assert proc_rss_bytes(os.getpid()) > 10 * 2**20 and proc_cpu_ns(os.getpid()) > 0
+    assert proc_rss_bytes(2**22 + 12345) is None  # no such process
+    sampler = RssSampler()
+    sampler.start({"self": os.getpid()}, period_s=0.05)
+    while not sampler.samples.get("self"):
+        time.sleep(0.01)
+    blob = bytearray(40 * 2**20)  # 40 MB, touched
+    for i in range(0, len(blob), 4096):
+        blob[i] = 1
+    deadline = time.monotonic() + 0.3
+    while time.monotonic() < deadline:
+        pass  # burn CPU
+    sampler.stop()
+    fig = sampler.figures(None)["self"]
+    assert fig["growth_mb"] >= 30 and fig["slope_mb_per_min"] > 0 and fig["cpu_percent"] > 5
+    del blob
