@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from spinemotion.config import CalibrationConfig, PerceptionConfig
@@ -98,6 +99,9 @@ class PerceptionPipeline:
         self.tracker: DisplacementTracker | None = None
         self._track_pending = False
         self._flow = None
+        self._seg_labels: np.ndarray | None = None  # tracking: the last segmented frame's labels,
+        self._carry_px = np.zeros(2)               # and the tracked motion since it (px)
+        self._since_seg = 0
         self.counters = {
             "frames": 0,
             "bad_frames": 0,
@@ -132,12 +136,23 @@ class PerceptionPipeline:
         """Segments, labels and (when active) records and tracks one frame; ProtocolError for bad input."""
         self.counters["frames"] += 1
         start = time.perf_counter()
+        T_C_U = self.frame_pose(stamp_ns)
+        labels, method = self._carried_labels(image), f"{self.segmenter.method}+flow"
+        if labels is None:
+            labels, method = self._segment(image, spacing_m, stamp_ns, T_C_U), self.segmenter.method
+        motion = self._track(image, labels, spacing_m, stamp_ns)
+        if method == self.segmenter.method and self.tracker is not None:  # motion from this frame on
+            self._seg_labels, self._carry_px, self._since_seg = labels, np.zeros(2), 0
+        self._record(image, labels, stamp_ns, spacing_m)
+        return FrameResult(labels, method, time.perf_counter() - start, T_C_U, motion)
+
+    def _segment(self, image, spacing_m, stamp_ns: int, T_C_U: np.ndarray | None) -> np.ndarray:
+        """Bone mask of the frame, labelled vertebra-wise when the model and the frame's pose are known."""
         try:
             seg = self.segmenter.segment(image, spacing_m)
         except ProtocolError:
             self.counters["bad_frames"] += 1
             raise
-        T_C_U = self.frame_pose(stamp_ns)
         T_label = T_C_U if T_C_U is not None else self.frame_pose(stamp_ns, self._label_poses)
         if T_label is None:
             self.counters["no_pose"] += 1
@@ -145,9 +160,24 @@ class PerceptionPipeline:
             labels = self.labeller.label_mask(seg.mask, T_label, spacing_m)
         else:
             labels = unlabelled(seg.mask)
-        motion = self._track(image, labels, spacing_m, stamp_ns)
-        self._record(image, labels, stamp_ns, spacing_m)
-        return FrameResult(labels, seg.method, time.perf_counter() - start, T_C_U, motion)
+        return labels
+
+    def _carried_labels(self, image: np.ndarray) -> np.ndarray | None:
+        """While tracking, between segmented frames (`track_segment_every`): the last segmented labels
+        moved by the tracked motion since. The bone moves a pixel or two per frame and the tracked
+        region is widened by a band, so the carried mask selects the same bone; the U-Net, the most
+        costly step, then runs on every k-th frame only. None when this frame must be segmented."""
+        every = self.config.track_segment_every
+        if self.tracker is None or self._seg_labels is None or self._since_seg + 1 >= every:
+            return None
+        if self._seg_labels.shape != image.shape:
+            return None
+        self._since_seg += 1
+        dx, dy = np.round(self._carry_px)
+        if dx == 0 and dy == 0:
+            return self._seg_labels
+        shift = np.float32([[1, 0, dx], [0, 1, dy]])
+        return cv2.warpAffine(self._seg_labels, shift, image.shape[::-1], flags=cv2.INTER_NEAREST)
 
     # --- sweeps -------------------------------------------------------------------------------
     def start_sweep(self) -> None:
@@ -195,6 +225,7 @@ class PerceptionPipeline:
 
     def stop_tracking(self) -> np.ndarray | None:
         tracker, self.tracker, self._track_pending = self.tracker, None, False
+        self._seg_labels = None
         return None if tracker is None else tracker.total_m
 
     def tracked_index(self) -> int | None:
@@ -217,4 +248,5 @@ class PerceptionPipeline:
         if step is not None:
             self.counters["track_steps"] += 1
             self.counters["track_invalid"] += int(not step.valid)
+            self._carry_px += step.step_m / np.asarray(spacing_m, dtype=float)
         return step

@@ -203,6 +203,7 @@ class PerceptionConfig(Section):
     flow: Literal["raft", "dis"] = "dis"       # measured better than the committed RAFT (its model card)
     raft_model: Path | None = None
     track_level: str = "L1"                    # the vertebra the probe holds during live tracking
+    track_segment_every: int = Field(2, ge=1)  # live tracking: U-Net every k-th frame, flow moves the mask
     voxel_size: float = Field(0.5e-3, gt=0)    # m, compounded volume
     compounding: Literal["mean", "max"] = "max"
     fill_holes: bool = True
