@@ -34,6 +34,18 @@ OPTIONAL_NODES = {
 }
 
 
+def _robot_trip(ctx: ScanContext, since_ns: int = 0, wait_s: float = 1.0) -> str:
+    """The reason of the robot's latest trip stamped after `since_ns`. The robot node publishes trips
+    from a thread of its own, so the report can trail the failed motion's reply: wait a moment for it
+    (found by the fault matrix: a scan ended by an FRI quality drop carried no trip reason)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        trips = [t for t in ctx.robot.trips if t.stamp_ns >= since_ns]
+        if trips or time.monotonic() >= deadline:
+            return trips[-1].trip_reason if trips else ""
+        time.sleep(0.05)
+
+
 def _call(ctx: ScanContext, node: str, verb: str, reason: str = "", timeout_s: float = 30.0) -> CommandReply:
     request = SimpleRequest(stamp_ns=time.time_ns(), reason=reason)
     try:
@@ -150,6 +162,7 @@ class Sweep:
         start, end = sweep_poses_R(ctx.model, inv(ctx.T_C_R), ctx.image_width_m(), scan.sweep_margin,
                                    scan.surface_cover)
         expected = self._expected_s(ctx, start, end)
+        started_ns = time.time_ns()
         while True:
             if "perception" in ctx.alive:
                 _call(ctx, "perception", "sweep_start", self.name)
@@ -158,8 +171,7 @@ class Sweep:
             if reply is not None:
                 break  # done (or failed: below); None means paused and retracted: do it again
         if not reply.done:
-            trip = ctx.robot.trips[-1].trip_reason if ctx.robot.trips else ""
-            raise ScanError(f"{self.name} failed: {reply.reason}", trip_reason=trip)
+            raise ScanError(f"{self.name} failed: {reply.reason}", trip_reason=_robot_trip(ctx, started_ns))
         ctx.results.setdefault(self.direction, {})["sweep"] = {
             "start_T_R_U": start.tolist(), "end_T_R_U": end.tolist(),
             "length_mm": round(float(np.linalg.norm(end[:3, 3] - start[:3, 3])) * 1e3, 1)}
@@ -264,10 +276,11 @@ class LiveTracking:
         if level not in ctx.model.levels:  # type: ignore[attr-defined]
             level = ctx.model.levels[0]  # type: ignore[attr-defined]
         T = hold_pose_R(ctx.model, inv(ctx.T_C_R), level, ctx.image_width_m(), scan.surface_cover)
+        started_ns = time.time_ns()
         reply = ctx.robot.call("sweep", sweep_request(T, T, scan.sweep_speed, scan.contact_force), 120.0)
         if not (reply.accepted and reply.done):
-            trip = ctx.robot.trips[-1].trip_reason if ctx.robot.trips else ""
-            raise ScanError(f"live tracking pose not reached: {reply.reason}", trip_reason=trip)
+            raise ScanError(f"live tracking pose not reached: {reply.reason}",
+                            trip_reason=_robot_trip(ctx, started_ns))
         try:
             self._track(ctx, level)
         finally:
@@ -329,9 +342,8 @@ class LiveTracking:
                 ctx.progress((time.monotonic() - started) / duration)
             controller = ctx.robot.state.controller if ctx.robot.state else ""
             if controller != "sweep/hold":
-                trip = ctx.robot.trips[-1].trip_reason if ctx.robot.trips else ""
                 raise ScanError(f"the hold on the tracked vertebra ended (robot: {controller or 'no state'})",
-                                trip_reason=trip)
+                                trip_reason=_robot_trip(ctx))
 
 
 def _bend(ctx: ScanContext, request) -> None:
