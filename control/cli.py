@@ -107,6 +107,7 @@ def register(groups) -> None:
                                                                "or the short versions tests/faults runs."),
         case: list[str] = typer.Option([], "--case", help="Only these cases or rigs (robot, tracker, us, "
                                                           "ft, launcher, link); repeatable."),
+        repeats: int = typer.Option(3, "--repeats", min=1, max=20, help="Runs of each case (all must pass)."),
     ) -> None:
         """The fault matrix (docs/faults.md): every injected fault, its expected and observed outcome."""
         from spinemotion.benchio import emit
@@ -117,7 +118,7 @@ def register(groups) -> None:
             typer.echo(f"{result['case']}: {result['expected']}: {mark} ({result['seconds']} s)", err=True)
 
         try:
-            result = run(long=long, only=case or None, on_result=progress)
+            result = run(long=long, only=case or None, repeats=repeats, on_result=progress)
         except ValueError as err:
             raise typer.BadParameter(str(err)) from err
         emit(result, json_out)
