@@ -74,6 +74,23 @@ def register(groups) -> None:
         with Bus.from_config(config_or_default(config), "operator") as bus:
             typer.echo(f"{verb}: {send_scan_command(bus, verb, reason)}")
 
+    @groups.root.command("robot-cmd")
+    def robot_cmd(
+        verb: str = typer.Argument(..., help="hold, retract, stop or reset (re-arm after a trip)."),
+        reason: str = typer.Option("operator", "--reason", help="Logged by the robot node."),
+        config: Path = typer.Option(None, "--config", "-c", help="Rig config YAML (default: the mock rig)."),
+    ) -> None:
+        """Sends one operator command to the robot node: hold still, retract, stop commanding, or reset."""
+        from spinemotion.bus import Bus
+        from spinemotion.control.operator_console import send_command
+        from spinemotion.core_cli import config_or_default
+
+        with Bus.from_config(config_or_default(config), "operator") as bus:
+            answer = send_command(bus, "robot", verb, reason, timeout_s=20.0)
+        typer.echo(f"{verb}: {answer}")
+        if answer != "accepted":
+            raise typer.Exit(1)
+
     @groups.bench.command("sweep")
     def bench_sweep(
         json_out: Path | None = typer.Option(None, "--json", help="Also write the result here."),

@@ -20,15 +20,24 @@ HELP = "[Enter] confirm   [p] pause   [r] resume   [a] abort"
 SCAN_VERBS = ("confirm", "pause", "resume", "abort")
 
 
-def send_scan_command(bus, verb: str, reason: str = "", timeout_s: float = 5.0) -> str:
-    """One `scan/cmd/<verb>`; returns what the protocol answered (raises when nobody answers)."""
+ROBOT_VERBS = ("hold", "retract", "stop", "reset")  # robot/cmd/* that take no target
+
+
+def send_command(bus, node: str, verb: str, reason: str = "", timeout_s: float = 5.0) -> str:
+    """One `<node>/cmd/<verb>` of the operator's (scan: SCAN_VERBS, robot: ROBOT_VERBS); returns what the
+    node answered (raises when nobody answers)."""
     from spinemotion.msgs import CommandReply, SimpleRequest
 
-    if verb not in SCAN_VERBS:
-        raise SpinemotionError(f"unknown scan command {verb!r}: expected one of {', '.join(SCAN_VERBS)}")
-    reply = bus.call("scan", verb, SimpleRequest(stamp_ns=time.time_ns(), reason=reason), CommandReply,
+    allowed = {"scan": SCAN_VERBS, "robot": ROBOT_VERBS}[node]
+    if verb not in allowed:
+        raise SpinemotionError(f"unknown {node} command {verb!r}: expected one of {', '.join(allowed)}")
+    reply = bus.call(node, verb, SimpleRequest(stamp_ns=time.time_ns(), reason=reason), CommandReply,
                      timeout_s)
     return "accepted" if reply.accepted else f"rejected: {reply.reason}"
+
+
+def send_scan_command(bus, verb: str, reason: str = "", timeout_s: float = 5.0) -> str:
+    return send_command(bus, "scan", verb, reason, timeout_s)
 
 
 def run_console(config: RigConfig, stop: threading.Event, lines: TextIO,

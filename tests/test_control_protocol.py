@@ -14,9 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from spinemotion.bus import Bus, free_port
-from spinemotion.config import NodeSpec, RigConfig
+from spinemotion.cli import build_app
+from spinemotion.config import NodeSpec, RigConfig, dump_config
 from spinemotion.control.kinematics import PROBE, LbrModel, solve_ik
 from spinemotion.control.protocol import run_scan
 from spinemotion.drivers.kuka.node import run as run_robot
@@ -164,7 +166,7 @@ def test_pause_retracts_resume_redoes_the_sweep_and_abort_retracts(rig: dict) ->
     assert rig["robot"][0].controller in ("sweep/idle", "sweep/retract", "hold")
 
 
-def test_lost_fri_mid_sweep_ends_in_a_clear_error_with_the_robot_held(rig: dict) -> None:
+def test_lost_fri_mid_sweep_ends_in_a_clear_error_with_the_robot_held(rig: dict, tmp_path: Path) -> None:
     states, emulator = rig["states"], rig["emulator"]
     thread, out = scan_in_thread(rig["config"])
     wait_state(states, lambda s: s.step == "sweep_left_lateral" and "sweep/sweep" in s.message, 40.0)
@@ -182,3 +184,12 @@ def test_lost_fri_mid_sweep_ends_in_a_clear_error_with_the_robot_held(rig: dict)
     second = emulator.stats()
     assert first["session"] in ("MONITORING_WAIT", "MONITORING_READY")  # the controller holds the arm
     assert np.abs(second["q"] - first["q"]).max() < 1e-5
+    # the operator re-arms it from a terminal
+    config_file = tmp_path / "rig.yaml"
+    config_file.write_text(dump_config(rig["config"]))
+    result = CliRunner().invoke(build_app(), ["robot-cmd", "reset", "--config", str(config_file)])
+    assert result.exit_code == 0 and "reset: accepted" in result.output, result.output
+    deadline = time.monotonic() + 20.0
+    while rig["robot"][0].session_state != 4 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert rig["robot"][0].session_state == 4, "not commanding again after robot-cmd reset"
