@@ -197,3 +197,60 @@ class RobotRig:
 
 def _reply(reply: CommandReply) -> dict:
     return {"accepted": reply.accepted, "done": reply.done, "reason": reply.reason}
+
+
+# -- the scan protocol on the robot rig --------------------------------------------------------------------
+
+R_P_C = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # CBCT axes in the phantom frame
+
+
+def lab_files(config: RigConfig, out: Any) -> dict[str, Any]:
+    """The neutral model and calibration files a lab has before a scan, made from the mock phantom (its
+    meshes, fast) and the mock rig's design values, as tests/test_control_protocol.py makes them."""
+    from pathlib import Path
+
+    from spinemotion.fusion.calibration import save_calibration
+    from spinemotion.fusion.spine_model import model_from_meshes_C, save_model
+    from spinemotion.geometry import inv, make_T
+    from spinemotion.mock_hw.device_world import RigTruth, image_frame_in_flange
+    from spinemotion.mock_hw.phantom import phantom_from_config
+
+    out = Path(out)
+    phantom = phantom_from_config(config.phantom)
+    truth = RigTruth()
+    T_C_P = inv(make_T(R_P_C, 0.5 * (phantom.bone_min_P + phantom.bone_max_P)))
+    meshes_C = {}
+    for level in phantom.levels:
+        mesh = phantom.anatomy.mesh_in_P(level)
+        mesh.apply_transform(T_C_P)
+        meshes_C[level] = mesh
+    save_model(model_from_meshes_C(meshes_C, R_P_C.T @ np.array([1.0, 0.0, 0.0])), out / "model")
+    T_C_O = T_C_P @ inv(truth.T_O_R @ phantom.T_R_P)
+    width = 256 * config.us.spacing[0]
+    paths: dict[str, Any] = {"model": out / "model"}
+    for name, T in (("T_C_O", T_C_O), ("T_O_R", truth.T_O_R), ("T_F_U", image_frame_in_flange(width))):
+        paths[name] = save_calibration(out / f"{name}.json", "fault matrix: rig design values", {}, T)
+    return paths
+
+
+class ScanRig(RobotRig):
+    """The robot rig with a neutral model and calibration files, for running the scan protocol's steps.
+
+    The shared anatomy (../shared/anatomy/lumbar-L1-L5) loads in a second; without it the procedural
+    phantom is made (slower)."""
+
+    def _start(self) -> None:
+        import tempfile
+        from pathlib import Path
+
+        shared = Path(__file__).resolve().parents[1].parent / "shared" / "anatomy" / "lumbar-L1-L5"
+        self.config.phantom = self.config.phantom.model_copy(
+            update={"anatomy": str(shared) if shared.is_dir() else "procedural"})
+        folder = Path(self._stack.enter_context(tempfile.TemporaryDirectory(prefix="faults-lab-")))
+        paths = lab_files(self.config, folder)
+        for name in ("T_C_O", "T_O_R", "T_F_U"):
+            setattr(self.config.calibration, name, paths[name])
+        super()._start()
+        self.config.scan = self.config.scan.model_copy(update={
+            "model": paths["model"], "directions": ["left_lateral"], "sweep_speed": 0.04,
+            "out_dir": folder / "scans"})

@@ -61,15 +61,36 @@ def run_case(case: FaultCase, rig: Any, long: bool = False) -> dict:
             "seconds": round(time.monotonic() - started, 2)}
 
 
+def run_repeated(case: FaultCase, rig: Any, long: bool, repeats: int) -> dict:
+    """`repeats` runs of one case as one result: it passes only when every run does."""
+    runs = [run_case(case, rig, long) for _ in range(repeats)]
+    if repeats == 1:
+        return runs[0]
+    failures = [f"run {i + 1}: {f}" for i, r in enumerate(runs) for f in r["failures"]]
+    return {**runs[0], "observed": [r["observed"] for r in runs], "runs": repeats,
+            "passes": sum(r["pass"] for r in runs), "pass": not failures, "failures": failures,
+            "seconds": round(sum(r["seconds"] for r in runs), 2)}
+
+
 def run_cases(cases: Iterable[FaultCase], rigs: dict[str, Callable[[], Any]], long: bool = False,
-              on_result: Callable[[dict], None] | None = None) -> list[dict]:
-    """Runs the cases in order, each rig kind built once (from `rigs[kind]()`, a context manager)."""
+              on_result: Callable[[dict], None] | None = None, repeats: int = 1) -> list[dict]:
+    """Runs the cases in order, each rig kind built once (from `rigs[kind]()`, a context manager);
+    a rig that cannot be built fails its cases with the reason."""
     results, built = [], {}
     with ExitStack() as stack:
         for case in cases:
             if case.rig not in built:
-                built[case.rig] = stack.enter_context(rigs[case.rig]())
-            result = run_case(case, built[case.rig], long)
+                try:
+                    built[case.rig] = stack.enter_context(rigs[case.rig]())
+                except Exception as err:
+                    built[case.rig] = err
+            rig = built[case.rig]
+            if isinstance(rig, Exception):
+                result = {"case": case.name, "fault": case.fault, "expected": case.expected, "why": case.why,
+                          "observed": {"rig_error": f"{type(rig).__name__}: {rig}"}, "pass": False,
+                          "failures": [f"rig {case.rig} could not start: {rig}"], "seconds": 0.0}
+            else:
+                result = run_repeated(case, rig, long, repeats)
             results.append(result)
             if on_result is not None:
                 on_result(result)
@@ -106,28 +127,30 @@ def expect(failures: list[str], ok: bool, message: str) -> None:
 def all_cases() -> list[FaultCase]:
     """Every row, grouped by rig (each rig is built once)."""
     from spinemotion.control.faults_devices import ft_cases, tracker_cases, us_cases
-    from spinemotion.control.faults_robot import robot_cases
+    from spinemotion.control.faults_robot import robot_cases, scan_cases
     from spinemotion.control.faults_system import system_cases
 
-    return [*robot_cases(), *tracker_cases(), *us_cases(), *ft_cases(), *system_cases()]
+    return [*robot_cases(), *scan_cases(), *tracker_cases(), *us_cases(), *ft_cases(), *system_cases()]
 
 
 def all_rigs() -> dict[str, Callable[[], Any]]:
-    from spinemotion.control.fault_rigs import RobotRig
+    from spinemotion.control.fault_rigs import RobotRig, ScanRig
     from spinemotion.control.faults_devices import DEVICE_RIGS
     from spinemotion.control.faults_system import SYSTEM_RIGS
 
-    return {"robot": RobotRig, **DEVICE_RIGS, **SYSTEM_RIGS}
+    return {"robot": RobotRig, "scan": ScanRig, **DEVICE_RIGS, **SYSTEM_RIGS}
 
 
-def bench_faults(long: bool = True, only: list[str] | None = None,
+def bench_faults(long: bool = True, only: list[str] | None = None, repeats: int = 3,
                  on_result: Callable[[dict], None] | None = None) -> dict:
-    """`spinemotion bench faults`: the matrix (long versions by default), its summary for the JSON."""
+    """`spinemotion bench faults`: the matrix (long versions, each case `repeats` times by default),
+    its summary for the JSON."""
     cases = [c for c in all_cases() if not only or c.name in only or c.rig in only]
     unknown = set(only or ()) - {c.name for c in all_cases()} - {c.rig for c in all_cases()}
     if unknown:
         raise ValueError(f"unknown fault case or rig {sorted(unknown)}; known: "
                          f"{', '.join(c.name for c in all_cases())}")
     started = time.monotonic()
-    results = run_cases(cases, all_rigs(), long=long, on_result=on_result)
-    return {"long": long, "seconds": round(time.monotonic() - started, 1), **summary(results)}
+    results = run_cases(cases, all_rigs(), long=long, on_result=on_result, repeats=repeats)
+    return {"long": long, "repeats": repeats, "seconds": round(time.monotonic() - started, 1),
+            **summary(results)}

@@ -233,6 +233,11 @@ def tracker_cases() -> list[FaultCase]:
             why="each poll times out (counted, health degraded with the reason); polling resumes by itself",
             inject=lambda rig, long: sensor_fault(rig, lambda e: e.stall(4.0 if long else 2.0),
                                                   4.0 if long else 2.0)),
+        FaultCase(
+            name="tracker_error_reply", rig="tracker", fault="3 tracking replies ERROR0D (system not ready)",
+            expected="degrade", check=degrade_check("tracker_device_errors"),
+            why="a device error while tracking is counted and the frame skipped; tracking goes on",
+            inject=lambda rig, long: sensor_fault(rig, lambda e: e.fail_next(0x0D, 9 if long else 3), 0.5)),
     ]
 
 
@@ -254,6 +259,11 @@ def us_cases() -> list[FaultCase]:
             expected="degrade", check=degrade_check("us_reconnects"),
             why="the grabber reconnects with back-off (counted); frames resume",
             inject=lambda rig, long: sensor_fault(rig, lambda e: e.disconnect(), 0.5)),
+        FaultCase(
+            name="grabber_corrupt", rig="us", fault="3 OpenIGTLink IMAGE messages with a wrong CRC",
+            expected="degrade", check=degrade_check("us_bad_frames"),
+            why="a damaged message is refused (never published as a frame) and counted; the stream goes on",
+            inject=lambda rig, long: sensor_fault(rig, lambda e: e.corrupt_next(9 if long else 3), 0.5)),
     ]
 
 

@@ -21,7 +21,7 @@ from spinemotion.control.faults import (
     max_command_step,
 )
 
-SWEEP_Y = (0.03, -0.03)          # a 6 cm sweep at 20 mm/s: 3 s in contact
+SWEEP_SPEED = 0.02               # m/s, RobotRig.sweep_request's
 
 
 def sweep_under_fault(rig: RobotRig, inject: Callable[[RobotRig], None], clear: Callable[[RobotRig], None],
@@ -29,9 +29,10 @@ def sweep_under_fault(rig: RobotRig, inject: Callable[[RobotRig], None], clear: 
     """Starts a sweep, injects the fault once the probe sweeps in contact, clears it after `fault_s`,
     lets the sweep end (or not), then recovers as an operator would. Returns the observations."""
     rig.settle()
-    rig.emulator.stats(reset=True)              # a fresh command log for this case
+    link0 = dict(rig.emulator.stats(reset=True)["link"])  # and a fresh command log for this case
     first_scan, t0 = len(rig.scan), time.monotonic()
-    started = rig.call("sweep", rig.sweep_request(*SWEEP_Y))
+    half = 0.5 * SWEEP_SPEED * (fault_s + 1.0)   # the sweep outlasts the fault by a second
+    started = rig.call("sweep", rig.sweep_request(half, -half))
     if not started.accepted:
         return {"error": f"sweep refused: {started.reason}"}
     in_contact = wait_for(lambda: rig.controller() == "sweep/sweep", 20.0)
@@ -59,7 +60,7 @@ def sweep_under_fault(rig: RobotRig, inject: Callable[[RobotRig], None], clear: 
         "max_joint_step_rad": rig.max_joint_step,
         "peak_force_n": round(max((f for t, f in rig.force_truth if t >= t0), default=0.0), 2),
         "force_limit_n": rig.max_force_n,
-        "link": stats["link"],
+        "link_changes": {k: v - link0.get(k, 0) for k, v in stats["link"].items() if v != link0.get(k, 0)},
         "fri_counters": rig.health[-1].counters and {k: v for k, v in rig.health[-1].counters.items()
                                                      if k in ("lost_packets", "timeouts", "late_replies",
                                                               "decode_errors", "duplicates", "stale")}
@@ -92,10 +93,14 @@ def common_checks(o: dict) -> list[str]:
     return failures
 
 
-def check_continue(o: dict) -> list[str]:
+def check_continue(o: dict, injected: str = "") -> list[str]:
+    """The sweep went on as if nothing happened, although the emulator did inject (`injected` counter)."""
     failures = common_checks(o)
     if "error" in o:
         return failures
+    if injected:
+        expect(failures, o["link_changes"].get(injected, 0) > 0,
+               f"the emulator never injected the fault ({injected}: {o['link_changes']})")
     expect(failures, not o["left_commanding"], f"commanding ended: {o['session_changes']}")
     expect(failures, not o["trips"], f"the supervisor tripped: {o['trips']}")
     expect(failures, o["end_controller"] in IDLE_CONTROLLERS,
@@ -139,13 +144,13 @@ def set_faults(**faults: Any) -> Callable[[RobotRig], None]:
     return lambda rig: rig.emulator.set_faults(**faults)
 
 
-CLEAR = set_faults(monitor_loss=0.0, command_loss=0.0, delay_s=0.0, reorder=0.0)
+CLEAR = set_faults(monitor_loss=0.0, command_loss=0.0, delay_s=0.0, reorder=0.0, corrupt=0.0, duplicate=0.0)
 
 
 def loss_case(percent: int) -> FaultCase:
     fraction = percent / 100
     if percent <= 1:
-        expected, check, why = "continue", check_continue, (
+        expected, check, why = "continue", lambda o: check_continue(o, "dropped"), (
             "a few lost datagrams leave FRI quality GOOD; the client counts the gaps and the step limit "
             "holds across them")
     elif percent <= 5:
@@ -172,9 +177,23 @@ def robot_cases() -> list[FaultCase]:
         inject=lambda rig, long: sweep_under_fault(rig, set_faults(delay_s=0.003), CLEAR, 1.0)))
     cases.append(FaultCase(
         name="fri_reorder_2pct", rig="robot", fault="2 % of monitoring messages reordered",
-        expected="continue", check=check_continue,
+        expected="continue", check=lambda o: check_continue(o, "reordered"),
         why="the client drops a stale message by its sequence counter and answers the newer one",
         inject=lambda rig, long: sweep_under_fault(rig, set_faults(reorder=0.02), CLEAR,
+                                                   2.0 if long else 1.0)))
+    cases.append(FaultCase(
+        name="fri_corrupt_2pct", rig="robot",
+        fault="2 % of monitoring messages damaged (truncated, flipped bytes)",
+        expected="continue", check=lambda o: check_continue(o, "corrupted"),
+        why="a datagram that does not decode, or decodes to a motion no arm makes, is dropped and counted; "
+            "the next one is answered",
+        inject=lambda rig, long: sweep_under_fault(rig, set_faults(corrupt=0.02), CLEAR,
+                                                   2.0 if long else 1.0)))
+    cases.append(FaultCase(
+        name="fri_duplicate_5pct", rig="robot", fault="5 % of monitoring messages sent twice",
+        expected="continue", check=lambda o: check_continue(o, "duplicated"),
+        why="a repeated sequence counter is dropped as a duplicate (counted), never answered twice",
+        inject=lambda rig, long: sweep_under_fault(rig, set_faults(duplicate=0.05), CLEAR,
                                                    2.0 if long else 1.0)))
     cases.append(FaultCase(
         name="fri_silence", rig="robot", fault="FRI silent for 0.3 s (cable pulled) mid-sweep",
@@ -191,3 +210,79 @@ def robot_cases() -> list[FaultCase]:
             rig, lambda r: r.emulator.safety_stop("fault matrix: emergency stop pressed"),
             lambda r: r.emulator.acknowledge_safety(), 0.5)))
     return cases
+
+
+# -- the scan protocol under a fault ------------------------------------------------------------------------
+
+def scan_under_fault(rig: Any, long: bool) -> dict:
+    """The protocol's own steps (calibration check, model, one sweep) with 20 % FRI loss injected
+    mid-sweep; then what the operator does: reset + retract, and the scan run again."""
+    import threading
+
+    from spinemotion.control.protocol import run_scan
+    from spinemotion.control.steps import CalibrationCheck, LoadModel, Sweep
+
+    def steps() -> list:
+        return [CalibrationCheck(), LoadModel(), Sweep("left_lateral")]
+
+    rig.settle()
+    rig.emulator.stats(reset=True)
+    first, t0 = len(rig.scan), time.monotonic()
+    out: list[dict] = []
+    thread = threading.Thread(target=lambda: out.append(run_scan(rig.config, steps=steps())), daemon=True)
+    thread.start()
+    in_sweep = wait_for(lambda: rig.controller() == "sweep/sweep", 60.0)
+    t_fault = time.monotonic()
+    rig.emulator.set_faults(monitor_loss=0.2, command_loss=0.2)
+    thread.join(30.0)
+    ended_after_s = round(time.monotonic() - t_fault, 2)
+    CLEAR(rig)
+    summary = out[0] if out else {}
+    protocol = [s for s in rig.scan[first:] if s.step != "robot"]
+    final = protocol[-1] if protocol else None
+    log = rig.emulator.commands()
+    recovery = rig.recover("fault matrix: operator resets after the stop")
+    again = run_scan(rig.config, steps=steps())
+    log += rig.emulator.commands()[len(log):]
+    return {
+        "in_sweep_before_fault": in_sweep, "protocol_ended_after_s": ended_after_s,
+        "status": summary.get("status"), "message": summary.get("message", "")[:300],
+        "trip_reason": summary.get("trip_reason", ""),
+        "final_state": {"status": final.status, "trip_reason": final.trip_reason} if final else None,
+        "max_step_rad": max_command_step(log), "max_joint_step_rad": rig.max_joint_step,
+        "peak_force_n": round(max((f for t, f in rig.force_truth if t >= t0), default=0.0), 2),
+        "force_limit_n": rig.max_force_n, "recovery": recovery,
+        "rerun_status": again["status"], "rerun_message": again["message"][:300],
+        "lifted_off_after_rerun": float(abs(rig.emulator.stats()["force_R"][2])) == 0.0,
+    }
+
+
+def check_scan(o: dict) -> list[str]:
+    failures: list[str] = []
+    expect(failures, o["in_sweep_before_fault"], "the protocol's sweep never reached contact")
+    expect(failures, o["status"] == "error" and o["protocol_ended_after_s"] < 25.0,
+           f"the protocol did not end in a clear error ({o['status']} after {o['protocol_ended_after_s']} s)")
+    carried = "sweep_left_lateral failed" in o["message"] and o["trip_reason"].startswith("fri_session")
+    expect(failures, carried, f"the protocol's error does not carry the robot's trip: {o['message']!r}, "
+                              f"trip {o['trip_reason']!r}")
+    expect(failures, o["final_state"] is not None and o["final_state"]["status"] == "error"
+           and o["final_state"]["trip_reason"] == o["trip_reason"],
+           f"scan/state's last protocol state is not the error with its trip: {o['final_state']}")
+    expect(failures, o["max_step_rad"] <= o["max_joint_step_rad"] + STEP_TOLERANCE_RAD,
+           f"the robot received a joint step of {o['max_step_rad']:.5f} rad per cycle")
+    expect(failures, o["peak_force_n"] <= o["force_limit_n"] + FORCE_OVERSHOOT_N,
+           f"peak contact force {o['peak_force_n']} N")
+    expect(failures, o["recovery"]["retract"]["done"], f"retract after the reset: {o['recovery']}")
+    expect(failures, o["rerun_status"] == "done" and o["lifted_off_after_rerun"],
+           f"the scan run again after the reset did not complete: {o['rerun_status']} ({o['rerun_message']})")
+    return failures
+
+
+def scan_cases() -> list[FaultCase]:
+    return [FaultCase(
+        name="scan_fri_loss_mid_sweep", rig="scan",
+        fault="20 % FRI loss each way during the scan protocol's sweep",
+        expected="safe_stop", check=check_scan,
+        why="the protocol ends in a clear error carrying the robot's trip (no hang, no silent retry); "
+            "after the operator's reset and retract the same scan runs again to the end",
+        inject=scan_under_fault)]

@@ -31,6 +31,8 @@ ROBOT_OK = {"in_contact_before_fault": True, "max_step_rad": 0.0004, "max_joint_
 
 def test_robot_checks_catch_steps_forces_silent_stops_and_failed_recovery() -> None:
     assert check_continue(ROBOT_OK) == []
+    assert check_continue({**ROBOT_OK, "link_changes": {}}, "dropped")  # nothing was injected
+    assert check_continue({**ROBOT_OK, "link_changes": {"dropped": 3}}, "dropped") == []
     assert check_continue({**ROBOT_OK, "max_step_rad": 0.0021})
     assert check_continue({**ROBOT_OK, "peak_force_n": 18.5})
     assert check_continue({**ROBOT_OK, "trips": [("safety_held", "fri_session: quality FAIR")]})
