@@ -259,9 +259,18 @@ class Register:
         except SpinemotionError as err:  # the sweep is done and its cloud kept: the scan goes on
             ctx.warn(f"{self.name} failed: {err} (the cloud {cloud_path} is kept for `spinemotion register`)")
             return
+        from spinemotion.fusion.instability import instability_report
+
+        # What the clinician came for: each motion segment's change from neutral, flagged against the
+        # published thresholds; in the file, the scan's results and (when flagged) a scan/state warning.
+        instability = instability_report(ctx.model.T_C_L0, {self.direction: result.poses})  # type: ignore[attr-defined]
         path = ctx.out_dir / f"registration_{self.direction}.json"
-        path.write_text(json.dumps({**result.as_dict(), "cloud": cloud_path}, indent=2) + "\n")
+        path.write_text(json.dumps({**result.as_dict(), "cloud": cloud_path, "instability": instability},
+                                   indent=2) + "\n")
         ctx.results[self.direction]["registration"] = str(path)
+        ctx.results[self.direction]["instability"] = instability["directions"][self.direction]
+        if instability["flagged"]:
+            ctx.warn(f"instability flagged ({self.direction}): {', '.join(instability['flagged'])}")
 
 
 class LiveTracking:
