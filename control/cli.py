@@ -60,6 +60,17 @@ def register(groups) -> None:
         if summary["status"] != "done":
             raise typer.Exit(1)
 
+    def operator_command(node: str, verb: str, reason: str, config: Path | None, timeout_s: float) -> None:
+        from spinemotion.bus import Bus
+        from spinemotion.control.operator_console import send_command
+        from spinemotion.core_cli import config_or_default
+
+        with Bus.from_config(config_or_default(config), "operator") as bus:
+            answer = send_command(bus, node, verb, reason, timeout_s)
+        typer.echo(f"{verb}: {answer}")
+        if answer != "accepted":
+            raise typer.Exit(1)
+
     @groups.root.command("scan-cmd")
     def scan_cmd(
         verb: str = typer.Argument(..., help="confirm, pause, resume or abort."),
@@ -67,12 +78,7 @@ def register(groups) -> None:
         config: Path = typer.Option(None, "--config", "-c", help="Rig config YAML (default: the mock rig)."),
     ) -> None:
         """Sends one operator command to a running scan (from a second terminal or an operator station)."""
-        from spinemotion.bus import Bus
-        from spinemotion.control.operator_console import send_scan_command
-        from spinemotion.core_cli import config_or_default
-
-        with Bus.from_config(config_or_default(config), "operator") as bus:
-            typer.echo(f"{verb}: {send_scan_command(bus, verb, reason)}")
+        operator_command("scan", verb, reason, config, 5.0)
 
     @groups.root.command("robot-cmd")
     def robot_cmd(
@@ -81,15 +87,7 @@ def register(groups) -> None:
         config: Path = typer.Option(None, "--config", "-c", help="Rig config YAML (default: the mock rig)."),
     ) -> None:
         """Sends one operator command to the robot node: hold still, retract, stop commanding, or reset."""
-        from spinemotion.bus import Bus
-        from spinemotion.control.operator_console import send_command
-        from spinemotion.core_cli import config_or_default
-
-        with Bus.from_config(config_or_default(config), "operator") as bus:
-            answer = send_command(bus, "robot", verb, reason, timeout_s=20.0)
-        typer.echo(f"{verb}: {answer}")
-        if answer != "accepted":
-            raise typer.Exit(1)
+        operator_command("robot", verb, reason, config, 20.0)
 
     @groups.bench.command("sweep")
     def bench_sweep(

@@ -36,10 +36,6 @@ def send_command(bus, node: str, verb: str, reason: str = "", timeout_s: float =
     return "accepted" if reply.accepted else f"rejected: {reply.reason}"
 
 
-def send_scan_command(bus, verb: str, reason: str = "", timeout_s: float = 5.0) -> str:
-    return send_command(bus, "scan", verb, reason, timeout_s)
-
-
 def run_console(config: RigConfig, stop: threading.Event, lines: TextIO,
                 say: Callable[[str], None]) -> None:
     """Until `stop`: shows each new step and every operator prompt, sends the keys read from `lines`."""
@@ -72,6 +68,6 @@ def run_console(config: RigConfig, stop: threading.Event, lines: TextIO,
                 say(f"unknown key {line.strip()!r}: {HELP}")
                 continue
             try:
-                say(f"{verb}: {send_scan_command(bus, verb, reason='operator console')}")
+                say(f"{verb}: {send_command(bus, 'scan', verb, reason='operator console')}")
             except SpinemotionError as err:
                 say(f"{verb}: {err}")
