@@ -254,7 +254,12 @@ def serve_stages(stages: ScanningStages, bus: object, stop: threading.Event) -> 
     def publish_trips() -> None:
         while not stop.is_set():
             for trip in stages.trips.take(timeout_s=0.2):
-                publisher.put(trip_message(trip, stages))
+                try:
+                    publisher.put(trip_message(trip, stages))
+                except Exception as err:  # zenoh's own error when the node's bus closes under us
+                    if stop.is_set():
+                        return
+                    log.error("robot: trip %s not published: %s", trip.kind, err)
 
     thread = threading.Thread(target=publish_trips, name="safety-trips", daemon=True)
     thread.start()

@@ -163,6 +163,7 @@ class RobotNode:
                 stop.wait(0.5)
 
     def close(self) -> None:
+        self._stop_requested = True  # the session ends because the node stops: not a trip
         if self.sunrise is not None:
             with contextlib.suppress(SpinemotionError, OSError):
                 self.sunrise.fri_stop()
