@@ -39,6 +39,7 @@ log = logging.getLogger(__name__)
 
 Progress = Callable[[str, float, str], None]  # (stage, overall fraction 0..1, message)
 
+LIVE_PATH_NICE = -5  # perception and fusion: frame -> poses has a deadline per frame
 GRAPH_NODES_LATE = ("perception", "fusion")  # started once their calibration / registrations exist
 COMMANDING_ACTIVE = 4  # FriSessionState
 REGISTRATION_POINTS, TRACKING_POINTS = 4_000, 800  # true vertices scored per level (fixed random subset)
@@ -110,7 +111,10 @@ def derived_config(opts: DemoOptions, out: Path) -> RigConfig:
     for spec in nodes:
         if spec.name == "recorder":
             spec.args = {**spec.args, "out": str(out / "session.mcap")}
-    config.nodes = [*nodes, NodeSpec(name="perception"), NodeSpec(name="fusion")]
+    # the live path ahead of the emulators and other work on a shared PC (spinemotion.priority)
+    live = {"nice": LIVE_PATH_NICE}
+    config.nodes = [*nodes, NodeSpec(name="perception", args=dict(live)),
+                    NodeSpec(name="fusion", args=dict(live))]
     if opts.free_ports:
         _free_endpoints(config, out)
     return config

@@ -37,6 +37,7 @@ from spinemotion.msgs import (
     VertebraPoses,
 )
 from spinemotion.node import NodeRuntime
+from spinemotion.priority import apply_node_nice
 
 from .kinematics import KinematicModel
 from .spine_model import SpineModel, load_model
@@ -90,6 +91,7 @@ def load_tracking(config: RigConfig, model_dir: Path,
 def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     from spinemotion.fusion.calibration import CalibrationChain
 
+    apply_node_nice(config, name)  # the live path's deadline: args.nice in the rig config
     settings = config.fusion
     loaded: tuple[SpineModel, KinematicModel] | None = None
     if settings.track_direction in settings.registrations:

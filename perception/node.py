@@ -38,6 +38,7 @@ from spinemotion.msgs import (
 )
 from spinemotion.node import NodeRuntime
 from spinemotion.perception.pipeline import FrameResult, PerceptionPipeline, chain_from_config
+from spinemotion.priority import apply_node_nice
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +87,7 @@ def motion_message(msg: UsFrame, result: FrameResult, level: str, method: str) -
 
 
 def run(config: RigConfig, name: str, stop: threading.Event) -> None:
+    apply_node_nice(config, name)  # the live path's deadline: args.nice in the rig config
     pipeline = PerceptionPipeline(config.perception, chain_from_config(config.calibration))
     frames: Latest[UsFrame] = Latest()
     models: Latest[dict[str, np.ndarray]] = Latest()
