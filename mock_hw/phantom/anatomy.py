@@ -83,11 +83,11 @@ class Anatomy:
 
     def fields(self, spacing_m: float = 0.5e-3) -> dict[str, VertebraField]:
         """Signed-distance grids of every vertebra in its Lk frame, built once per spacing and cached."""
-        from spinemotion.mock_hw.phantom.fields import build_field
+        from spinemotion.mock_hw.phantom.fields import cached_field
 
         key = round(float(spacing_m), 9)
         if key not in self._fields:
-            self._fields[key] = {level: build_field(self.meshes[level], spacing_m) for level in self.levels}
+            self._fields[key] = {level: cached_field(self.meshes[level], spacing_m) for level in self.levels}
         return self._fields[key]
 
     def write(self, folder: str | Path, suffix: str = ".ply") -> Path:

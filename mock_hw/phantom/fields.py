@@ -146,6 +146,24 @@ def occupancy_grid(
     return (np.cumsum(toggles[:, :, :nz], axis=2) % 2).astype(bool)
 
 
+def cached_field(mesh, spacing_m: float = 0.5e-3) -> VertebraField:
+    """`build_field` through the phantom's disk cache (keyed by the mesh, the spacing and this module)."""
+    import sys
+
+    from spinemotion.mock_hw.phantom.cache import array_digest, cached_arrays, source_digest
+
+    key = {"mesh": array_digest(np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)),
+           "spacing_m": float(spacing_m), "code": source_digest(sys.modules[__name__])}
+
+    def build() -> dict[str, np.ndarray]:
+        built = build_field(mesh, spacing_m)
+        return {"origin_m": built.origin_m, "spacing_m": np.float64(built.spacing_m), "sdf": built.sdf}
+
+    arrays = cached_arrays("sdf", key, build)
+    return VertebraField(origin_m=np.asarray(arrays["origin_m"], float), spacing_m=float(arrays["spacing_m"]),
+                         sdf=np.asarray(arrays["sdf"], np.float32))
+
+
 def build_field(
     mesh,
     spacing_m: float = 0.5e-3,

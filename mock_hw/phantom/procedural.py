@@ -70,11 +70,28 @@ def _procedural_cached(levels: tuple[str, ...], seed: int, resolution_m: float) 
         raise ConfigError(
             f"procedural anatomy has morphometry for {', '.join(MORPHOMETRY)}; not for {unknown}"
         )
-    rng = np.random.default_rng(seed)
-    size = float(np.clip(rng.normal(1.0, 0.04), 0.9, 1.1))  # one patient: all levels scale together
-    dims = {level: _jitter(MORPHOMETRY[level], size, rng) for level in levels}
-    poses = _stack(levels, dims, rng)
-    meshes = {level: _vertebra_mesh(dims[level], poses[level], resolution_m) for level in levels}
+    import sys
+
+    import trimesh
+
+    from spinemotion.mock_hw.phantom.cache import cached_arrays, source_digest
+
+    def build() -> dict[str, np.ndarray]:
+        rng = np.random.default_rng(seed)
+        size = float(np.clip(rng.normal(1.0, 0.04), 0.9, 1.1))  # one patient: all levels scale together
+        dims = {level: _jitter(MORPHOMETRY[level], size, rng) for level in levels}
+        poses = _stack(levels, dims, rng)
+        arrays = {}
+        for level in levels:
+            mesh = _vertebra_mesh(dims[level], poses[level], resolution_m)
+            arrays[f"{level}_vertices"], arrays[f"{level}_faces"] = mesh.vertices, mesh.faces
+        return arrays
+
+    key = {"levels": list(levels), "seed": seed, "resolution_m": resolution_m,
+           "code": source_digest(sys.modules[__name__])}
+    arrays = cached_arrays("procedural", key, build)
+    meshes = {level: trimesh.Trimesh(arrays[f"{level}_vertices"], arrays[f"{level}_faces"], process=False)
+              for level in levels}
     return anatomy_from_meshes_P(meshes, source=f"procedural(seed={seed})")
 
 
