@@ -78,9 +78,26 @@ class DemoRun:
 # -- 1. the derived rig config ----------------------------------------------------------------------
 
 def _free_port(kind: str = "tcp") -> int:
+    """A free loopback port below the kernel's ephemeral range. Port 0 would hand out an ephemeral one,
+    which any socket bound to port 0 later (every Zenoh peer listens on one) may take before the
+    device node binds it: mock_us once failed to start with EADDRINUSE that way."""
+    import random
     import socket
 
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM) as s:
+    try:
+        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = 32768
+    family = socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM
+    for _ in range(100):
+        port = random.randrange(20000, max(20001, low))
+        with socket.socket(socket.AF_INET, family) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    with socket.socket(socket.AF_INET, family) as s:  # all taken: the kernel's choice, as before
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
