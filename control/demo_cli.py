@@ -139,13 +139,15 @@ def register(groups) -> None:
                  "frames_not_tracked": live["frames_not_tracked"]}
         result = {
             "minutes": minutes, "source": str(source),
-            "memory": live["rss"], "max_growth_mb": max(growth.values()) if growth else None,
+            "memory": live["rss"], "memory_warmup_s": live["rss_warmup_s"],
+            "max_growth_mb": max(growth.values()) if growth else None,
             "fri_late_fraction": live["fri_late_fraction"], "fri_lost_fraction": live["fri_lost_fraction"],
             "fri": live["counters"]["robot"], "drops": drops,
             "tracking_hz": live["tracking_hz"], "us_frame_hz": live["us_frame_hz"],
             "frame_to_pose_latency_p99_ms": live["frame_to_pose_latency_p99_ms"],
             "per_minute": live["per_minute"], "accuracy": live.get("accuracy"), "scan": live["scan"],
             "graph_stop_s": live["graph_stop_s"], "exit_codes": live["exit_codes"],
+            "fri_rearms": sum("re-armed" in w for w in (live["scan"].get("warnings") or [])),
         }
         late = result["fri_late_fraction"]
         result["goals"] = {"memory_growth_mb_max": 20.0, "fri_late_fraction_max": 0.001, "frame_drops": 0}

@@ -134,13 +134,44 @@ def live_config(opts: LiveOptions, out: Path):
     return config
 
 
+class RearmedLiveTracking:
+    """control's LiveTracking for the measured time, re-armed when the FRI session drops out of commanding
+    (on a starved 2-core PC the link can miss its 100 ms deadline; the robot then holds until an
+    operator's reset, which the unattended operator gives, as in the demo). Each re-arm is a warning
+    and counted; a soak reports them rather than ending at the first."""
+
+    name, weight, direction = "live_tracking", 3.0, ""
+    MAX_REARMS = 5
+
+    def __init__(self) -> None:
+        self.rearms = 0
+
+    def run(self, ctx) -> None:
+        from spinemotion.control.demo import EnsureCommanding
+        from spinemotion.control.protocol import ScanError
+        from spinemotion.control.steps import LiveTracking
+
+        scan = ctx.config.scan
+        deadline = time.monotonic() + scan.tracking_duration_s
+        while True:
+            scan.tracking_duration_s = max(1.0, deadline - time.monotonic())
+            EnsureCommanding("live_tracking").run(ctx)
+            try:
+                LiveTracking().run(ctx)
+                return
+            except ScanError as err:
+                commanding = "commanding" in str(err) or "hold on the tracked vertebra ended" in str(err)
+                if not commanding or self.rearms >= self.MAX_REARMS or deadline - time.monotonic() < 5.0:
+                    raise
+                self.rearms += 1
+                ctx.warn(f"live tracking interrupted ({err}); re-armed, tracking again ({self.rearms})")
+
+
 def live_steps() -> list:
     """The protocol's steps that live tracking needs: the rig ready, the model, neutral, the hold."""
-    from spinemotion.control.demo import EnsureCommanding
-    from spinemotion.control.steps import BendPhantom, CalibrationCheck, LiveTracking, LoadModel
+    from spinemotion.control.steps import BendPhantom, CalibrationCheck, LoadModel
 
-    return [CalibrationCheck(), LoadModel(), BendPhantom("neutral"), EnsureCommanding("live_tracking"),
-            LiveTracking()]
+    return [CalibrationCheck(), LoadModel(), BendPhantom("neutral"), RearmedLiveTracking()]
 
 
 def run_live(opts: LiveOptions, progress: Callable[[str], None] | None = None,
@@ -195,7 +226,8 @@ def run_live(opts: LiveOptions, progress: Callable[[str], None] | None = None,
         "source": str(Path(opts.source).resolve()), "duration_s": opts.duration_s,
         "exit_codes": exit_codes, "graph_stop_s": round(stop_s, 2),
         **live_figures(meter, window),
-        "rss": rss.figures(window),
+        "rss": rss.figures(window, warmup_s=min(60.0, 0.1 * opts.duration_s)),
+        "rss_warmup_s": min(60.0, 0.1 * opts.duration_s),
     }
     try:
         tracking = score_tracking(run, collector) if collector is not None else {}
@@ -321,14 +353,16 @@ class RssSampler:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
 
-    def figures(self, window: tuple[int, int] | None) -> dict[str, dict]:
-        """Per node: RSS at the start and end of the window, growth, the fitted slope per minute, and
-        the CPU the node used over the window (percent of one core)."""
+    def figures(self, window: tuple[int, int] | None, warmup_s: float = 0.0) -> dict[str, dict]:
+        """Per node: RSS at the start and end of the window (after `warmup_s` in it: the first frames
+        allocate the flow, the observer table, buffers filling to their bound), growth, the fitted
+        slope per minute, and the CPU the node used over the window (percent of one core)."""
         out = {}
         for name, samples in self.samples.items():
             a = np.array(samples, dtype=np.int64)
             if window is not None:
-                inside = a[(a[:, 0] >= window[0]) & (a[:, 0] <= window[1])]
+                start = window[0] + int(warmup_s * 1e9)
+                inside = a[(a[:, 0] >= start) & (a[:, 0] <= window[1])]
                 a = inside if len(inside) >= 2 else a
             if len(a) < 2:
                 continue
