@@ -33,6 +33,10 @@ class EmulatorOptions:
     cpus: list[int] = field(default_factory=list)
     record_commands: bool = False
     quality_time_constant_s: float = 0.2     # the controller's averaging of missed answers
+    ft_port: int | None = None               # also serve an F/T sensor on the flange (socketcand) here
+    ft_node_id: int = 1
+    ft_counts_per_newton: float = 1000.0
+    ft_counts_per_newton_metre: float = 20000.0
 
 
 def _build(options: EmulatorOptions) -> Any:
@@ -92,6 +96,44 @@ def _set_contact(emulator: Any, arg: dict[str, Any]) -> bool | Exception:
     return True
 
 
+def _serve_ft(emulator: Any, options: EmulatorOptions) -> Any:
+    """An F/T sensor emulator on the flange, fed the arm's true contact force at its own 1 kHz (in this
+    process, so the sensor sees the arm without a bus hop); socketcand on 127.0.0.1:`ft_port`."""
+    from spinemotion.control.kinematics import FLANGE, LbrModel
+    from spinemotion.mock_hw.device_world import RigTruth
+    from spinemotion.mock_hw.ft.emulator import FtFaults, FtSensorModel, wrench_in_sensor
+    from spinemotion.mock_hw.ft.socketcand import SocketcandServer
+
+    truth = RigTruth()
+    model = LbrModel()  # the sensor thread's own (Pinocchio data is not thread-safe); the flange frame only
+
+    def wrench() -> tuple[np.ndarray, np.ndarray]:
+        arm = emulator.arm
+        T_R_F = model.fk(arm.q.copy(), FLANGE)
+        return wrench_in_sensor(T_R_F, arm.force_R.copy(), truth.T_F_S, truth.probe_face_F)
+
+    sensor = FtSensorModel(wrench, options.ft_node_id, options.ft_counts_per_newton,
+                           options.ft_counts_per_newton_metre, FtFaults(noise_N=0.02, noise_Nm=0.0005),
+                           seed=options.seed)
+    return sensor, SocketcandServer(sensor, options.ft_port).start()
+
+
+def _ft_fault(sensor: Any, arg: dict[str, Any]) -> bool | Exception:
+    """kind "bus_off" or "status" (for `seconds`), or "drop" (`samples`)."""
+    if sensor is None:
+        return ValueError("no F/T sensor in this emulator (EmulatorOptions.ft_port)")
+    kind = arg.get("kind")
+    if kind == "bus_off":
+        sensor.bus_off_for(float(arg["seconds"]))
+    elif kind == "status":
+        sensor.fault_for(float(arg["seconds"]))
+    elif kind == "drop":
+        sensor.drop_next(int(arg["samples"]))
+    else:
+        return ValueError(f"unknown F/T fault {kind!r}")
+    return True
+
+
 def _serve(conn: Any, options: EmulatorOptions) -> None:
     """Child process: emulator loop in a thread, Sunrise server, test hooks on the pipe."""
     from spinemotion.drivers.kuka.realtime import apply_realtime
@@ -104,6 +146,7 @@ def _serve(conn: Any, options: EmulatorOptions) -> None:
         apply_realtime(options.realtime_priority - 1)
     emulator = _build(options)
     server = SunriseServer(emulator).start()
+    ft_sensor, ft_server = _serve_ft(emulator, options) if options.ft_port is not None else (None, None)
     stop = threading.Event()
     notes: list[str] = []
 
@@ -139,6 +182,8 @@ def _serve(conn: Any, options: EmulatorOptions) -> None:
                 conn.send(True)
             elif verb == "contact":
                 conn.send(_set_contact(emulator, arg))
+            elif verb == "ft_fault":
+                conn.send(_ft_fault(ft_sensor, arg))
             elif verb == "stats":
                 with emulator.lock:
                     out = _summary(emulator)
@@ -155,6 +200,8 @@ def _serve(conn: Any, options: EmulatorOptions) -> None:
     finally:
         stop.set()
         thread.join(timeout=2.0)
+        if ft_server is not None:
+            ft_server.stop()
         server.close()
         emulator.close()
 
@@ -227,6 +274,10 @@ class EmulatorProcess:
     def set_contact(self, **params: Any) -> None:
         """Fields of the current contact, e.g. stiffness_n_per_m=4000 for a stiffness step."""
         self._ask("contact", {"kind": "update", **params})
+
+    def ft_fault(self, kind: str, **params: float) -> None:
+        """The flange F/T sensor (ft_port): "bus_off"/"status" for seconds=, or "drop" samples=."""
+        self._ask("ft_fault", {"kind": kind, **params})
 
     def stats(self, reset: bool = False) -> dict[str, Any]:
         return self._ask("stats", reset)
