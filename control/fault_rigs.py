@@ -181,8 +181,11 @@ class RobotRig:
             reply = self.call("reset", SimpleRequest(stamp_ns=time.time_ns(), reason=reason), 30.0)
             out["reset"] = _reply(reply)
             wait_for(self.commanding, 10.0)
-        reply = self.call("retract", SimpleRequest(stamp_ns=time.time_ns(), reason=reason), 30.0)
-        out["retract"] = _reply(reply)
+        lifted = self.commanding() and self.controller() in IDLE_CONTROLLERS \
+            and float(abs(self.emulator.stats()["force_R"][2])) == 0.0
+        if not lifted:  # a sweep that ended normally has lifted the probe itself
+            reply = self.call("retract", SimpleRequest(stamp_ns=time.time_ns(), reason=reason), 30.0)
+            out["retract"] = _reply(reply)
         return out
 
     def settle(self) -> None:

@@ -127,18 +127,21 @@ def expect(failures: list[str], ok: bool, message: str) -> None:
 def all_cases() -> list[FaultCase]:
     """Every row, grouped by rig (each rig is built once)."""
     from spinemotion.control.faults_devices import ft_cases, tracker_cases, us_cases
+    from spinemotion.control.faults_force import force_cases
     from spinemotion.control.faults_robot import robot_cases, scan_cases
     from spinemotion.control.faults_system import system_cases
 
-    return [*robot_cases(), *scan_cases(), *tracker_cases(), *us_cases(), *ft_cases(), *system_cases()]
+    return [*robot_cases(), *scan_cases(), *force_cases(), *tracker_cases(), *us_cases(), *ft_cases(),
+            *system_cases()]
 
 
 def all_rigs() -> dict[str, Callable[[], Any]]:
     from spinemotion.control.fault_rigs import RobotRig, ScanRig
     from spinemotion.control.faults_devices import DEVICE_RIGS
+    from spinemotion.control.faults_force import ForceRig
     from spinemotion.control.faults_system import SYSTEM_RIGS
 
-    return {"robot": RobotRig, "scan": ScanRig, **DEVICE_RIGS, **SYSTEM_RIGS}
+    return {"robot": RobotRig, "scan": ScanRig, "robot_ft": ForceRig, **DEVICE_RIGS, **SYSTEM_RIGS}
 
 
 def bench_faults(long: bool = True, only: list[str] | None = None, repeats: int = 3,

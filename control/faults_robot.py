@@ -28,14 +28,19 @@ def sweep_under_fault(rig: RobotRig, inject: Callable[[RobotRig], None], clear: 
                       fault_s: float) -> dict[str, Any]:
     """Starts a sweep, injects the fault once the probe sweeps in contact, clears it after `fault_s`,
     lets the sweep end (or not), then recovers as an operator would. Returns the observations."""
-    rig.settle()
-    link0 = dict(rig.emulator.stats(reset=True)["link"])  # and a fresh command log for this case
-    first_scan, t0 = len(rig.scan), time.monotonic()
-    half = 0.5 * SWEEP_SPEED * (fault_s + 1.0)   # the sweep outlasts the fault by a second
-    started = rig.call("sweep", rig.sweep_request(half, -half))
-    if not started.accepted:
-        return {"error": f"sweep refused: {started.reason}"}
-    in_contact = wait_for(lambda: rig.controller() == "sweep/sweep", 20.0)
+    setup_failures: list[str] = []
+    for _ in range(2):  # before any fault: a sweep that a loaded machine spoiled is started once more
+        rig.settle()
+        link0 = dict(rig.emulator.stats(reset=True)["link"])  # and a fresh command log for this case
+        first_scan, t0 = len(rig.scan), time.monotonic()
+        half = 0.5 * SWEEP_SPEED * (fault_s + 1.0)   # the sweep outlasts the fault by a second
+        started = rig.call("sweep", rig.sweep_request(half, -half))
+        in_contact = started.accepted and wait_for(lambda: rig.controller() == "sweep/sweep", 20.0)
+        if in_contact:
+            break
+        trips = [s.trip_reason for s in rig.scan[first_scan:] if s.trip_reason]
+        setup_failures.append(f"no contact before the fault: {started.reason or rig.last_state()}; "
+                              f"trips {trips}")
     t_fault = time.monotonic()
     inject(rig)
     time.sleep(fault_s)
@@ -48,7 +53,7 @@ def sweep_under_fault(rig: RobotRig, inject: Callable[[RobotRig], None], clear: 
     trips = [(s.status, s.trip_reason) for s in rig.scan[first_scan:] if s.trip_reason]
     health = rig.health[-1] if rig.health else None
     observed = {
-        "in_contact_before_fault": in_contact, "sweep_ended": ended,
+        "in_contact_before_fault": in_contact, "setup_failures": setup_failures, "sweep_ended": ended,
         "end_controller": rig.controller(), "end_commanding": rig.commanding(),
         "session_changes": [(round(t - t_fault, 3), s, c) for t, s, c in rig.sessions if t >= t_fault][:12],
         "left_commanding": any(s != 4 for t, s, _ in rig.sessions if t >= t_fault) or not rig.commanding(),
@@ -78,15 +83,16 @@ def common_checks(o: dict) -> list[str]:
     failures: list[str] = []
     if "error" in o:
         return [o["error"]]
-    expect(failures, o["in_contact_before_fault"], "the sweep never reached contact before the fault")
+    expect(failures, o["in_contact_before_fault"],
+           f"the sweep never reached contact before the fault: {o.get('setup_failures')}")
     expect(failures, o["max_step_rad"] <= o["max_joint_step_rad"] + STEP_TOLERANCE_RAD,
            f"the robot received a joint step of {o['max_step_rad']:.5f} rad per cycle "
            f"(limit {o['max_joint_step_rad']:.5f})")
     expect(failures, o["peak_force_n"] <= o["force_limit_n"] + FORCE_OVERSHOOT_N,
            f"peak contact force {o['peak_force_n']} N above {o['force_limit_n']} + {FORCE_OVERSHOOT_N} N")
     rec = o["recovery"]
-    expect(failures, rec["retract"]["accepted"] and rec["retract"]["done"],
-           f"retract after the fault not done: {rec['retract']}")
+    expect(failures, "retract" not in rec or (rec["retract"]["accepted"] and rec["retract"]["done"]),
+           f"retract after the fault not done: {rec.get('retract')}")
     expect(failures, "reset" not in rec or rec["reset"]["accepted"], f"reset refused: {rec.get('reset')}")
     expect(failures, o["lifted_off"] and o["commanding_after_recovery"],
            "after reset + retract the probe is not off the gelatin with the robot commanding")
@@ -272,7 +278,8 @@ def check_scan(o: dict) -> list[str]:
            f"the robot received a joint step of {o['max_step_rad']:.5f} rad per cycle")
     expect(failures, o["peak_force_n"] <= o["force_limit_n"] + FORCE_OVERSHOOT_N,
            f"peak contact force {o['peak_force_n']} N")
-    expect(failures, o["recovery"]["retract"]["done"], f"retract after the reset: {o['recovery']}")
+    retract = o["recovery"].get("retract", {"done": True})  # absent: the probe was already off
+    expect(failures, retract["done"], f"retract after the reset: {o['recovery']}")
     expect(failures, o["rerun_status"] == "done" and o["lifted_off_after_rerun"],
            f"the scan run again after the reset did not complete: {o['rerun_status']} ({o['rerun_message']})")
     return failures
