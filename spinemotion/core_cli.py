@@ -54,9 +54,20 @@ def register(groups) -> None:
         config: Path = ConfigOption,
     ) -> None:
         """Run one node in this process until Ctrl-C."""
+        import logging
+        import os
+        import sys
+
         from spinemotion.node import run_node
 
         run_node(name, config_or_default(config))
+        # Stopped: the node has closed its devices, files and bus. Exit now, without the interpreter's
+        # teardown (Zenoh's runtime, the numeric libraries): it took 2.4 s at load 25 and more than
+        # the launcher's 5 s grace at load 50, which then SIGKILLed nodes that had stopped cleanly.
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
 
     @app.command()
     def record(
