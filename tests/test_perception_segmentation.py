@@ -56,6 +56,27 @@ def test_classical_sees_nothing_in_plain_speckle():
     assert ClassicalSegmenter().segment(image, SPACING).mask.sum() < 30
 
 
+def test_classical_puts_the_surface_at_the_echo_peak_not_its_tail():
+    """An echo like the simulator's (a pulse centred on the surface, a long tail into the bone): the
+    ridge of the smoothed profile lies below the surface; the mask starts at the pulse's peak."""
+    rng = np.random.default_rng(3)
+    h, w = 256, 200
+    rows = np.arange(h, dtype=np.float32)[:, None]
+    surface = 100.0 + 8 * np.sin(np.arange(w) / 30.0)
+    u = rows - surface[None, :]
+    echo = np.where(
+        u < 0,
+        np.exp(-0.5 * (u / 0.6) ** 2),
+        np.maximum(np.exp(-0.5 * (u / 0.6) ** 2), 0.6 * np.exp(-u / 3.7)),
+    )
+    image = rng.rayleigh(1.0, (h, w)) * 40 * np.where(u > 12, 0.1, 1.0) + 210 * echo
+    seg = ClassicalSegmenter().segment(np.clip(image, 0, 255).astype(np.uint8), SPACING)
+    found = np.flatnonzero(seg.mask.any(axis=0))
+    top = np.argmax(seg.mask, axis=0)[found]
+    assert len(found) > 0.9 * w
+    assert np.mean(np.abs(top - np.rint(surface[found])) <= 0.5) > 0.9
+
+
 @pytest.mark.parametrize(
     "bad", [np.zeros((10,), np.uint8), np.zeros((64, 64), np.float32), np.zeros((64, 64, 3), np.uint8)]
 )
