@@ -26,6 +26,7 @@ import socket
 import struct
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -75,6 +76,9 @@ def is_loopback(host: str) -> bool:
     return host.startswith("127.") or host in ("::1", "localhost")
 
 
+LATENCY_SAMPLES = 1 << 16  # > a 60 s `bench fri` run at 1 kHz
+
+
 @dataclass
 class ReplyStats:
     """What the controller saw of the client's answers (for tests and `bench fri`)."""
@@ -91,7 +95,8 @@ class ReplyStats:
     overruns: int = 0
     max_command_gap_ns: int = 0
     max_send_gap_ns: int = 0
-    latencies_ns: list[int] = field(default_factory=list)   # in-time and late answers
+    # in-time and late answers, the newest LATENCY_SAMPLES (a list grows ~13 MB per 30 min at 200 Hz)
+    latencies_ns: deque[int] = field(default_factory=lambda: deque(maxlen=LATENCY_SAMPLES))
     # (command sequence, reflected sequence, q, arrival ns) of every in-time command, when recording
     command_log: list[tuple[int, int, np.ndarray, int]] = field(default_factory=list)
     record_commands: bool = False

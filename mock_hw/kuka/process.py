@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import threading
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -61,7 +62,7 @@ def _build(options: EmulatorOptions) -> Any:
 
 def _summary(emulator: Any) -> dict[str, Any]:
     s = emulator.stats
-    out = {k: v for k, v in s.__dict__.items() if not isinstance(v, list)}
+    out = {k: v for k, v in s.__dict__.items() if not isinstance(v, (list, deque))}
     out["latencies_ns"] = np.asarray(s.latencies_ns, dtype=np.int64)
     out["session"] = emulator.session_state.name
     out["quality"] = emulator.quality.name
