@@ -40,9 +40,11 @@ def export_onnx(
     path: Path,
     input_names: list[str],
     output_name: str,
+    metadata: dict[str, str] | None = None,
 ) -> Path:
     """ONNX (opset 17) with dynamic height and width, through the TorchScript exporter, which gives
-    plain static graphs that ONNX Runtime optimises well."""
+    plain static graphs that ONNX Runtime optimises well; `metadata` goes into the model's
+    metadata_props (the runner reads e.g. the padding multiple from there)."""
     model.eval()
     axes = {name: {2: "height", 3: "width"} for name in [*input_names, output_name]}
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -57,6 +59,14 @@ def export_onnx(
         dynamic_axes=axes,
         do_constant_folding=True,
     )
+    if metadata:
+        import onnx
+
+        proto = onnx.load(str(path))
+        for key, value in metadata.items():
+            entry = proto.metadata_props.add()
+            entry.key, entry.value = key, str(value)
+        onnx.save(proto, str(path))
     return path
 
 

@@ -162,8 +162,14 @@ class UpdateBlock(nn.Module):
 
 
 class RAFTSmall(nn.Module):
-    """Inputs two grey images (N, 1, H, W) in [0, 255], H and W multiples of 8; returns the list of
-    flow estimates (N, 2, H, W) in pixels, one per iteration (the last is the answer)."""
+    """Inputs two grey images (N, 1, H, W) in [0, 255], H a multiple of 8 and W of 8 * `pool_x`;
+    returns the list of flow estimates (N, 2, H, W) in pixels, one per iteration (the last is the
+    answer).
+
+    `pool_x` averages that many columns before the encoders. B-mode pixels are anisotropic (about
+    0.15 mm per column, 0.27 mm per row, and the lateral point-spread is 4+ columns wide), so
+    pooling 2 columns gives near-square pixels, as RAFT's natural-image design assumes, loses little
+    lateral detail and halves the cost; the flow is scaled back to full-resolution pixels."""
 
     def __init__(
         self,
@@ -173,6 +179,7 @@ class RAFTSmall(nn.Module):
         levels: int = 2,
         radius: int = 3,
         iters: int = 5,
+        pool_x: int = 1,
     ) -> None:
         super().__init__()
         self.hidden, self.context, self.levels, self.radius, self.iters = (
@@ -182,6 +189,7 @@ class RAFTSmall(nn.Module):
             radius,
             iters,
         )
+        self.pool_x = int(pool_x)
         self.fnet = Encoder(feat)
         self.cnet = Encoder(hidden + context)
         self.update = UpdateBlock(levels * (2 * radius + 1) ** 2, hidden, context)
@@ -190,6 +198,8 @@ class RAFTSmall(nn.Module):
         self, image1: torch.Tensor, image2: torch.Tensor, iters: int | None = None, last_only: bool = False
     ) -> list[torch.Tensor]:
         x1, x2 = 2 * (image1 / 255.0) - 1, 2 * (image2 / 255.0) - 1
+        if self.pool_x > 1:
+            x1, x2 = (F.avg_pool2d(x, (1, self.pool_x)) for x in (x1, x2))
         b = x1.shape[0]
         fmaps = self.fnet(torch.cat([x1, x2], 0))
         corr = CorrPyramid(fmaps[:b], fmaps[b:], self.levels, self.radius)
@@ -200,23 +210,25 @@ class RAFTSmall(nn.Module):
         coords1 = coords0.clone()
         out = []
         n = iters or self.iters
+        up = (8, 8 * self.pool_x)  # feature cells → full-resolution pixels (rows, columns)
+        scale = torch.tensor([float(up[1]), float(up[0])], device=x1.device).view(1, 2, 1, 1)
         for i in range(n):
             coords1 = coords1.detach()
             h, delta = self.update(h, ctx, corr(coords1), coords1 - coords0)
             coords1 = coords1 + delta
             if not last_only or i == n - 1:
-                out.append(
-                    8 * F.interpolate(coords1 - coords0, scale_factor=8, mode="bilinear", align_corners=True)
-                )
+                flow = F.interpolate(coords1 - coords0, scale_factor=up, mode="bilinear", align_corners=True)
+                out.append(flow * scale)
         return out
 
 
 class RAFTExport(nn.Module):
     """The ONNX face of RAFTSmall: `image1`, `image2` → `flow` (the last iteration only)."""
 
-    def __init__(self, net: RAFTSmall) -> None:
+    def __init__(self, net: RAFTSmall, iters: int | None = None) -> None:
         super().__init__()
         self.net = net
+        self.iters = iters
 
     def forward(self, image1: torch.Tensor, image2: torch.Tensor) -> torch.Tensor:
-        return self.net(image1, image2, last_only=True)[-1]
+        return self.net(image1, image2, iters=self.iters, last_only=True)[-1]

@@ -18,9 +18,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 
 from spinemotion.perception.training.common import Budget, export_onnx, load_init, setup, write_json
-from spinemotion.perception.training.nets import RAFTExport, RAFTSmall
+from spinemotion.perception.training.nets import CorrPyramid, RAFTExport, RAFTSmall, coords_grid
 
 MODEL_DIR = Path(__file__).resolve().parents[1] / "models" / "raft"
 
@@ -34,8 +35,8 @@ def bone_weight(labels: np.ndarray) -> np.ndarray:
 CROP = 160  # training crops (RAFT trains on crops too); a multiple of 16
 
 
-def crop_near_bone(a, b, flow, weight, rng: np.random.Generator):
-    """A CROP x CROP window per sample, centred near the bone most of the time."""
+def crop_near_bone(a, b, flow, weight, rng: np.random.Generator, size: int = CROP):
+    """A size x size window per sample, centred near the bone most of the time."""
     out = [[], [], [], []]
     h, w = a.shape[1:]
     for i in range(len(a)):
@@ -43,14 +44,14 @@ def crop_near_bone(a, b, flow, weight, rng: np.random.Generator):
         if len(rows) and rng.random() < 0.8:
             j = int(rng.integers(len(rows)))
             r0, c0 = (
-                rows[j] - CROP // 2 + int(rng.integers(-40, 41)),
-                cols[j] - CROP // 2 + int(rng.integers(-40, 41)),
+                rows[j] - size // 2 + int(rng.integers(-40, 41)),
+                cols[j] - size // 2 + int(rng.integers(-40, 41)),
             )
         else:
-            r0, c0 = int(rng.integers(0, h - CROP + 1)), int(rng.integers(0, w - CROP + 1))
-        r0, c0 = int(np.clip(r0, 0, h - CROP)), int(np.clip(c0, 0, w - CROP))
+            r0, c0 = int(rng.integers(0, h - size + 1)), int(rng.integers(0, w - size + 1))
+        r0, c0 = int(np.clip(r0, 0, h - size)), int(np.clip(c0, 0, w - size))
         for k, arr in enumerate((a, b, flow, weight)):
-            out[k].append(arr[i, r0 : r0 + CROP, c0 : c0 + CROP])
+            out[k].append(arr[i, r0 : r0 + size, c0 : c0 + size])
     return [np.array(o) for o in out]
 
 
@@ -113,24 +114,48 @@ def sequence_loss(preds: list[torch.Tensor], flow: torch.Tensor, weight: torch.T
     return loss
 
 
+def feature_match_loss(model: RAFTSmall, a: torch.Tensor, b: torch.Tensor, flow: torch.Tensor):
+    """Supervises the feature encoder directly: the soft-argmax of each cell's level-0 correlation
+    window should be the true motion in cells. Why: from scratch the update block's random response
+    to the correlation passes the encoder almost no gradient, and runs without this sat at the
+    zero-flow loss for 600+ steps (a known RAFT plateau; an auxiliary cost-volume loss breaks it)."""
+    x1, x2 = 2 * (a / 255.0) - 1, 2 * (b / 255.0) - 1
+    if model.pool_x > 1:
+        x1, x2 = (F.avg_pool2d(x, (1, model.pool_x)) for x in (x1, x2))
+    n = a.shape[0]
+    f = model.fnet(torch.cat([x1, x2], 0))
+    _, _, h, w = f.shape
+    window = CorrPyramid(f[:n], f[n:], 1, model.radius)(coords_grid(n, h, w, a.device))
+    k = 2 * model.radius + 1
+    prob = torch.softmax(window, dim=1).view(n, k, k, h, w)  # (ky, kx)
+    delta = torch.linspace(-model.radius, model.radius, k, device=a.device).view(1, k, 1, 1)
+    ex, ey = (prob.sum(1) * delta).sum(1), (prob.sum(2) * delta).sum(1)
+    cell = (8 * model.pool_x, 8)
+    target = F.avg_pool2d(flow, (cell[1], cell[0]))
+    return ((ex - target[:, 0] / cell[0]).abs() + (ey - target[:, 1] / cell[1]).abs()).mean()
+
+
 @torch.no_grad()
 def validate(model: RAFTSmall, data, batch: int = 8) -> dict[str, float]:
     model.eval()
-    all_epe, bone_epe = [], []
+    all_epe, bone_epe, axial = [], [], []
     for i in range(0, len(data["image0"]), batch):
         a = torch.from_numpy(data["image0"][i : i + batch].astype(np.float32)[:, None])
         b = torch.from_numpy(data["image1"][i : i + batch].astype(np.float32)[:, None])
         pred = model(a, b, last_only=True)[-1].numpy().transpose(0, 2, 3, 1)
-        epe = np.linalg.norm(pred - data["flow"][i : i + batch].astype(np.float32), axis=-1)
+        diff = pred - data["flow"][i : i + batch].astype(np.float32)
+        epe = np.linalg.norm(diff, axis=-1)
         near = bone_weight(data["labels0"][i : i + batch]) > 1
         all_epe.append(epe.mean(axis=(1, 2)))
         bone_epe.append(
             np.array([e[m].mean() if m.any() else np.nan for e, m in zip(epe, near, strict=True)])
         )
+        axial.append(np.abs(diff[..., 1]).mean(axis=(1, 2)))
     model.train()
     return {
         "epe": float(np.mean(np.concatenate(all_epe))),
         "epe_bone": float(np.nanmean(np.concatenate(bone_epe))),
+        "axial_error": float(np.mean(np.concatenate(axial))),  # watched: the first models had none
     }
 
 
@@ -144,6 +169,10 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=50000)
     parser.add_argument("--batch", type=int, default=6)
     parser.add_argument("--iters", type=int, default=4)
+    parser.add_argument("--export-iters", type=int, default=None, help="ONNX iterations (default --iters)")
+    parser.add_argument("--pool-x", type=int, default=2, help="columns averaged before the encoders")
+    parser.add_argument("--crop", type=int, default=CROP, help="training crop size (a multiple of 16)")
+    parser.add_argument("--feature-loss", type=float, default=1.0, help="weight of feature_match_loss")
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
@@ -153,28 +182,29 @@ def main() -> None:
     train = dict(np.load(args.data / "flow-train.npz"))
     val = dict(np.load(args.data / "flow-val.npz"))
     weights = bone_weight(train["labels0"])
-    model = RAFTSmall(iters=args.iters)
+    model = RAFTSmall(iters=args.iters, pool_x=args.pool_x)
     if args.init is not None:
         print({"init": str(args.init), "tensors": load_init(model, args.init, prefix="net.")}, flush=True)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-5)
     budget = Budget(args.minutes, args.max_steps)
     rng = np.random.default_rng(args.seed)
+    checkpoint = args.data / f"{args.out.name}-best.pt"  # beside the data, not committed
     best, best_state, step, history = np.inf, None, 0, []
     while not budget.done(step):
         idx = rng.integers(len(train["image0"]), size=args.batch)
         a, b, flow, w = crop_near_bone(
-            train["image0"][idx], train["image1"][idx], train["flow"][idx], weights[idx], rng
+            train["image0"][idx], train["image1"][idx], train["flow"][idx], weights[idx], rng, args.crop
         )
         a, b, flow = augment(a, b, flow, rng, near=w > 1)
         frac = min(budget.elapsed_s / (60.0 * args.minutes), 1.0)
         for group in opt.param_groups:  # short warm-up, then cosine decay over the time budget
             group["lr"] = args.lr * min(1.0, (step + 1) / 200) * 0.5 * (1 + np.cos(np.pi * frac))
-        preds = model(
-            torch.from_numpy(np.ascontiguousarray(a[:, None])),
-            torch.from_numpy(np.ascontiguousarray(b[:, None])),
-            iters=args.iters,
-        )
-        loss = sequence_loss(preds, torch.from_numpy(flow.transpose(0, 3, 1, 2).copy()), torch.from_numpy(w))
+        ta = torch.from_numpy(np.ascontiguousarray(a[:, None]))
+        tb = torch.from_numpy(np.ascontiguousarray(b[:, None]))
+        tflow = torch.from_numpy(flow.transpose(0, 3, 1, 2).copy())
+        loss = sequence_loss(model(ta, tb, iters=args.iters), tflow, torch.from_numpy(w))
+        if args.feature_loss > 0:
+            loss = loss + args.feature_loss * feature_match_loss(model, ta, tb, tflow)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -193,12 +223,16 @@ def main() -> None:
             print(history[-1], flush=True)
             if metrics["epe_bone"] < best:
                 best, best_state = metrics["epe_bone"], {k: v.clone() for k, v in model.state_dict().items()}
+                torch.save(best_state, checkpoint)  # kept as it improves: a stopped run loses nothing
     model.load_state_dict(best_state)
-    checkpoint = args.data / f"{args.out.name}-best.pt"  # beside the data, not committed
-    torch.save(best_state, checkpoint)
     zeros = torch.zeros(1, 1, 256, 256)
     path = export_onnx(
-        RAFTExport(model), (zeros, zeros), args.out / "raft_small_us.onnx", ["image1", "image2"], "flow"
+        RAFTExport(model, args.export_iters),
+        (zeros, zeros),
+        args.out / "raft_small_us.onnx",
+        ["image1", "image2"],
+        "flow",
+        metadata={"pad_multiple": str(8 * args.pool_x)},
     )
     write_json(
         args.out / "training.json",
