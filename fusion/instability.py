@@ -1,16 +1,22 @@
 """The clinician's readout: motion of each segment between neighbours, flagged against thresholds.
 
 For each motion segment (upper over lower vertebra), the relative pose T_lower_upper is taken at
-neutral and at each extreme; the readout is its change: the translation of the upper vertebra's
-origin in the lower vertebra's frame (split into anterior-posterior, lateral and axial components,
-with the sagittal one the spondylolisthesis measure), and the angulation (rotation angle of the
-relative motion). Thresholds are published radiographic criteria, named with their sources:
+neutral and at each extreme; the readout is its change: the angulation (rotation angle of the relative
+motion, split into sagittal, coronal and axial parts) and the translation of the segment's centre —
+the point midway between the two vertebrae's neutral origins, near the disc, carried by the upper
+vertebra — in the lower vertebra's frame (anterior-posterior, lateral, axial components; the sagittal
+one is the spondylolisthesis measure). Measured at the disc, a rotation about the joint is no
+translation; measured at the vertebra's centroid, every normal bend would look like a slip.
+
+Thresholds are published radiographic criteria for flexion-extension films, named with their sources,
+so they are applied to the sagittal directions (flexion, extension) only; lateral bends are reported
+without flags (`criteria_apply: false`):
 
 - "white_panjabi": White & Panjabi, Clinical Biomechanics of the Spine, 2nd ed. (1990), lumbar
   checklist: sagittal translation > 4.5 mm, sagittal rotation > 15 deg (L1-L4 segments), > 20 deg (L4-L5);
-- "dynamic_radiograph": the common flexion-extension criteria of >= 3 mm translation or >= 10 deg
-  angulation between neighbours (e.g. Boden & Wiesel, Spine 15(6):571-576, 1990, who also showed how
-  often such values occur in asymptomatic people, which is why both sets are reported).
+- "dynamic_radiograph": the common flexion-extension criteria of >= 3 mm sagittal translation or
+  >= 10 deg angulation between neighbours (e.g. Boden & Wiesel, Spine 15(6):571-576, 1990, who also
+  showed how often such values occur in asymptomatic people, which is why both sets are reported).
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import numpy as np
 
 from spinemotion.geometry import inv, to_rotvec
 
+SAGITTAL_DIRECTIONS = ("flexion", "extension")  # the criteria are defined on flexion-extension films
 THRESHOLDS = {
     "white_panjabi": {
         "translation_mm": 4.5,
@@ -43,7 +50,10 @@ def segment_motion(
     rel0 = inv(T_C_lower0) @ T_C_upper0
     rel = inv(T_C_lower) @ T_C_upper
     change = rel @ inv(rel0)  # motion of the upper one seen from the lower one
-    shift = rel[:3, 3] - rel0[:3, 3]  # Lk axes: x anterior, y left, z superior
+    # the segment's centre (midway between the neutral origins) as a point of the upper vertebra
+    centre_U = 0.5 * (inv(T_C_upper0)[:3, :3] @ (T_C_lower0[:3, 3] - T_C_upper0[:3, 3]))
+    # where it moved, in the lower vertebra's axes (x anterior, y left, z superior)
+    shift = (rel[:3, :3] @ centre_U + rel[:3, 3]) - (rel0[:3, :3] @ centre_U + rel0[:3, 3])
     rotvec = to_rotvec(change)
     return {
         "translation_mm": float(np.linalg.norm(shift) * 1e3),
@@ -66,9 +76,7 @@ def flags(name: str, motion: dict[str, float]) -> dict[str, bool]:
             if name == "L4-L5"
             else limits["angulation_deg"]
         )
-        translation = (
-            motion["sagittal_translation_mm"] if key == "white_panjabi" else motion["translation_mm"]
-        )
+        translation = motion["sagittal_translation_mm"]
         angle = motion["sagittal_angulation_deg"] if key == "white_panjabi" else motion["angulation_deg"]
         out[key] = (
             bool(translation > limits["translation_mm"] or angle > angle_limit)
@@ -84,10 +92,12 @@ def instability_report(neutral: dict[str, np.ndarray], extremes: dict[str, dict[
     report: dict = {"thresholds": THRESHOLDS, "directions": {}}
     for direction, poses in extremes.items():
         segments = {}
+        applies = direction in SAGITTAL_DIRECTIONS
         for upper, lower in itertools.pairwise(levels):
             name = f"{upper}-{lower}"
             motion = segment_motion(neutral[lower], neutral[upper], poses[lower], poses[upper])
-            segments[name] = {**motion, "flags": flags(name, motion)}
+            found = flags(name, motion) if applies else dict.fromkeys(THRESHOLDS, False)
+            segments[name] = {**motion, "criteria_apply": applies, "flags": found}
         report["directions"][direction] = segments
     report["flagged"] = sorted(
         {

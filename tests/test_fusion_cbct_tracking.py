@@ -149,3 +149,18 @@ def test_instability_flags_a_slipped_segment() -> None:
     assert segments["L4-L5"]["flags"] == {"white_panjabi": False, "dynamic_radiograph": False}
     assert segments["L4-L5"]["angulation_deg"] == pytest.approx(4.0, abs=1e-6)
     assert report["flagged"] == ["flexion:L3-L4"]
+
+
+def test_a_normal_bend_about_the_disc_is_no_translation_and_lateral_bends_are_not_flagged() -> None:
+    """Measured at the disc, not the centroid: 12 deg about the joint moves L3's origin ~2 mm, no slip."""
+    levels = ("L3", "L4", "L5")
+    neutral = {lv: make_T(t=[0, 0, 0.035 * (2 - i)]) for i, lv in enumerate(levels)}
+    disc = 0.5 * (neutral["L3"][:3, 3] + neutral["L4"][:3, 3])
+    for direction, axis in (("flexion", [0, 1, 0]), ("left_lateral", [1, 0, 0])):
+        bend = make_T(t=disc) @ from_rotvec(np.radians(12.0) * np.array(axis)) @ make_T(t=-disc)
+        poses = {"L5": neutral["L5"], "L4": neutral["L4"], "L3": bend @ neutral["L3"]}
+        segment = instability_report(neutral, {direction: poses})["directions"][direction]["L3-L4"]
+        assert segment["translation_mm"] == pytest.approx(0.0, abs=1e-6)
+        assert segment["angulation_deg"] == pytest.approx(12.0, abs=1e-6)
+        assert segment["criteria_apply"] == (direction == "flexion")
+        assert segment["flags"] == {"white_panjabi": False, "dynamic_radiograph": direction == "flexion"}
