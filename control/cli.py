@@ -120,7 +120,7 @@ def register(groups) -> None:
         json_out: Path | None = typer.Option(None, "--json", help="Also write the result here."),
         long: bool = typer.Option(True, "--long/--short", help="Long faults and more cycles (default), "
                                                                "or the short versions tests/faults runs."),
-        case: list[str] = typer.Option([], "--case", help="Only these cases or rigs (robot, scan, robot_ft, "
+        case: list[str] = typer.Option([], "--case", help="Only these cases or rigs (robot, robot_ft, "
                                                           "tracker, us, ft, launcher, link); repeatable."),
         repeats: int = typer.Option(3, "--repeats", min=1, max=20, help="Runs of each case (all must pass)."),
     ) -> None:

@@ -198,6 +198,29 @@ class RobotRig:
         wait_for(lambda: self.commanding() and self.controller() in IDLE_CONTROLLERS, 10.0)
 
 
+def scan_config(rig: RobotRig) -> RigConfig:
+    """A copy of the rig's config with a neutral model and calibration files, for the scan protocol's
+    steps (made once per rig). The robot node keeps its own config: its nominal probe calibration is the
+    one in the files (both are the holder's design, `image_frame_in_flange`)."""
+    import tempfile
+    from pathlib import Path
+
+    if getattr(rig, "_scan_config", None) is None:
+        shared = Path(__file__).resolve().parents[1].parent / "shared" / "anatomy" / "lumbar-L1-L5"
+        config = rig.config.model_copy(deep=True)
+        config.phantom = config.phantom.model_copy(
+            update={"anatomy": str(shared) if shared.is_dir() else "procedural"})
+        folder = Path(rig._stack.enter_context(tempfile.TemporaryDirectory(prefix="faults-lab-")))
+        paths = lab_files(config, folder)
+        for name in ("T_C_O", "T_O_R", "T_F_U"):
+            setattr(config.calibration, name, paths[name])
+        config.scan = config.scan.model_copy(update={
+            "model": paths["model"], "directions": ["left_lateral"], "sweep_speed": 0.04,
+            "out_dir": folder / "scans"})
+        rig._scan_config = config
+    return rig._scan_config
+
+
 def _reply(reply: CommandReply) -> dict:
     return {"accepted": reply.accepted, "done": reply.done, "reason": reply.reason}
 
@@ -234,26 +257,3 @@ def lab_files(config: RigConfig, out: Any) -> dict[str, Any]:
     for name, T in (("T_C_O", T_C_O), ("T_O_R", truth.T_O_R), ("T_F_U", image_frame_in_flange(width))):
         paths[name] = save_calibration(out / f"{name}.json", "fault matrix: rig design values", {}, T)
     return paths
-
-
-class ScanRig(RobotRig):
-    """The robot rig with a neutral model and calibration files, for running the scan protocol's steps.
-
-    The shared anatomy (../shared/anatomy/lumbar-L1-L5) loads in a second; without it the procedural
-    phantom is made (slower)."""
-
-    def _start(self) -> None:
-        import tempfile
-        from pathlib import Path
-
-        shared = Path(__file__).resolve().parents[1].parent / "shared" / "anatomy" / "lumbar-L1-L5"
-        self.config.phantom = self.config.phantom.model_copy(
-            update={"anatomy": str(shared) if shared.is_dir() else "procedural"})
-        folder = Path(self._stack.enter_context(tempfile.TemporaryDirectory(prefix="faults-lab-")))
-        paths = lab_files(self.config, folder)
-        for name in ("T_C_O", "T_O_R", "T_F_U"):
-            setattr(self.config.calibration, name, paths[name])
-        super()._start()
-        self.config.scan = self.config.scan.model_copy(update={
-            "model": paths["model"], "directions": ["left_lateral"], "sweep_speed": 0.04,
-            "out_dir": folder / "scans"})

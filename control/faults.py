@@ -136,12 +136,12 @@ def all_cases() -> list[FaultCase]:
 
 
 def all_rigs() -> dict[str, Callable[[], Any]]:
-    from spinemotion.control.fault_rigs import RobotRig, ScanRig
+    from spinemotion.control.fault_rigs import RobotRig
     from spinemotion.control.faults_devices import DEVICE_RIGS
     from spinemotion.control.faults_force import ForceRig
     from spinemotion.control.faults_system import SYSTEM_RIGS
 
-    return {"robot": RobotRig, "scan": ScanRig, "robot_ft": ForceRig, **DEVICE_RIGS, **SYSTEM_RIGS}
+    return {"robot": RobotRig, "robot_ft": ForceRig, **DEVICE_RIGS, **SYSTEM_RIGS}
 
 
 def bench_faults(long: bool = True, only: list[str] | None = None, repeats: int = 3,

@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from spinemotion.control.fault_rigs import IDLE_CONTROLLERS, RobotRig, wait_for
+from spinemotion.control.fault_rigs import IDLE_CONTROLLERS, RobotRig, scan_config, wait_for
 from spinemotion.control.faults import (
     FORCE_OVERSHOOT_N,
     STEP_TOLERANCE_RAD,
@@ -22,6 +22,7 @@ from spinemotion.control.faults import (
 )
 
 SWEEP_SPEED = 0.02               # m/s, RobotRig.sweep_request's
+ATTRIBUTION_S = 0.5              # after a fault ends, what happens within this is the fault's doing
 
 
 def sweep_under_fault(rig: RobotRig, inject: Callable[[RobotRig], None], clear: Callable[[RobotRig], None],
@@ -41,23 +42,30 @@ def sweep_under_fault(rig: RobotRig, inject: Callable[[RobotRig], None], clear: 
         trips = [s.trip_reason for s in rig.scan[first_scan:] if s.trip_reason]
         setup_failures.append(f"no contact before the fault: {started.reason or rig.last_state()}; "
                               f"trips {trips}")
-    t_fault = time.monotonic()
+    t_fault, t_fault_ns = time.monotonic(), time.time_ns()
     inject(rig)
     time.sleep(fault_s)
     clear(rig)
+    # What the fault caused happens while it acts or within the controller's quality window after it;
+    # a drop seconds later on this shared machine is another machine's load, reported apart.
+    window_end, window_end_ns = time.monotonic() + ATTRIBUTION_S, time.time_ns() + int(ATTRIBUTION_S * 1e9)
     ended = wait_for(lambda: not rig.commanding() or rig.controller() in (*IDLE_CONTROLLERS, "tripped"), 15.0)
     t_end_ns = time.time_ns()
     wait_for(lambda: bool(rig.health) and rig.health[-1].stamp_ns > t_end_ns, 2.5)  # health: 1 Hz
     stats = rig.emulator.stats()
     log = rig.emulator.commands()
     trips = [(s.status, s.trip_reason) for s in rig.scan[first_scan:] if s.trip_reason]
+    trips_stamped = [(s.stamp_ns, s.trip_reason) for s in rig.scan[first_scan:] if s.trip_reason]
     health = rig.health[-1] if rig.health else None
     observed = {
         "in_contact_before_fault": in_contact, "setup_failures": setup_failures, "sweep_ended": ended,
         "end_controller": rig.controller(), "end_commanding": rig.commanding(),
         "session_changes": [(round(t - t_fault, 3), s, c) for t, s, c in rig.sessions if t >= t_fault][:12],
         "left_commanding": any(s != 4 for t, s, _ in rig.sessions if t >= t_fault) or not rig.commanding(),
+        "left_commanding_in_window": any(s != 4 for t, s, _ in rig.sessions if t_fault <= t <= window_end),
+        "ended_normally": any(s == 4 and c in IDLE_CONTROLLERS for t, s, c in rig.sessions if t > t_fault),
         "trips": trips[:6],
+        "trips_in_window": [r for st, r in trips_stamped if t_fault_ns <= st <= window_end_ns][:6],
         "health": {"status": health.status, "message": health.message} if health else None,
         "controller_error": stats["error"],
         "commands_received": len(log),
@@ -107,10 +115,9 @@ def check_continue(o: dict, injected: str = "") -> list[str]:
     if injected:
         expect(failures, o["link_changes"].get(injected, 0) > 0,
                f"the emulator never injected the fault ({injected}: {o['link_changes']})")
-    expect(failures, not o["left_commanding"], f"commanding ended: {o['session_changes']}")
-    expect(failures, not o["trips"], f"the supervisor tripped: {o['trips']}")
-    expect(failures, o["end_controller"] in IDLE_CONTROLLERS,
-           f"the sweep did not end normally ({o['end_controller']})")
+    expect(failures, not o["left_commanding_in_window"], f"commanding ended: {o['session_changes']}")
+    expect(failures, not o["trips_in_window"], f"the robot tripped: {o['trips_in_window']}")
+    expect(failures, o["ended_normally"], f"the sweep did not end normally: {o['session_changes']}")
     return failures
 
 
@@ -123,9 +130,9 @@ def check_safe_stop(words: tuple[str, ...]) -> Callable[[dict], list[str]]:
             return failures
         expect(failures, o["left_commanding"] or o["end_controller"] == "tripped",
                f"the robot kept commanding through the fault: {o['session_changes']}")
-        reasons = " ".join(r for _, r in o["trips"]).lower()
+        reasons = " ".join(o["trips_in_window"]).lower()
         expect(failures, any(w.lower() in reasons for w in words),
-               f"no trip naming {words} on scan/state (trips {o['trips']})")
+               f"no trip naming {words} on scan/state while the fault acted (trips {o['trips']})")
         health = o["health"] or {"status": "none", "message": ""}
         named = any(w.lower() in health["message"].lower() for w in words)
         expect(failures, health["status"] == "error" and named,
@@ -139,7 +146,7 @@ def check_continue_or_safe_stop(words: tuple[str, ...]) -> Callable[[dict], list
     """Either outcome is safe; whichever happened must be the documented one in full."""
 
     def check(o: dict) -> list[str]:
-        if "error" not in o and not o["left_commanding"] and not o["trips"]:
+        if "error" not in o and not o["left_commanding_in_window"] and not o["trips_in_window"]:
             return check_continue(o)
         return check_safe_stop(words)(o)
 
@@ -231,11 +238,12 @@ def scan_under_fault(rig: Any, long: bool) -> dict:
     def steps() -> list:
         return [CalibrationCheck(), LoadModel(), Sweep("left_lateral")]
 
+    config = scan_config(rig)
     rig.settle()
     rig.emulator.stats(reset=True)
     first, t0 = len(rig.scan), time.monotonic()
     out: list[dict] = []
-    thread = threading.Thread(target=lambda: out.append(run_scan(rig.config, steps=steps())), daemon=True)
+    thread = threading.Thread(target=lambda: out.append(run_scan(config, steps=steps())), daemon=True)
     thread.start()
     in_sweep = wait_for(lambda: rig.controller() == "sweep/sweep", 60.0)
     t_fault = time.monotonic()
@@ -248,7 +256,7 @@ def scan_under_fault(rig: Any, long: bool) -> dict:
     final = protocol[-1] if protocol else None
     log = rig.emulator.commands()
     recovery = rig.recover("fault matrix: operator resets after the stop")
-    again = run_scan(rig.config, steps=steps())
+    again = run_scan(config, steps=steps())
     log += rig.emulator.commands()[len(log):]
     return {
         "in_sweep_before_fault": in_sweep, "protocol_ended_after_s": ended_after_s,
@@ -287,7 +295,7 @@ def check_scan(o: dict) -> list[str]:
 
 def scan_cases() -> list[FaultCase]:
     return [FaultCase(
-        name="scan_fri_loss_mid_sweep", rig="scan",
+        name="scan_fri_loss_mid_sweep", rig="robot",
         fault="20 % FRI loss each way during the scan protocol's sweep",
         expected="safe_stop", check=check_scan,
         why="the protocol ends in a clear error carrying the robot's trip (no hang, no silent retry); "

@@ -23,6 +23,7 @@ def test_step_is_per_client_cycle_across_lost_commands_and_restarts() -> None:
 
 ROBOT_OK = {"in_contact_before_fault": True, "max_step_rad": 0.0004, "max_joint_step_rad": 0.002,
             "peak_force_n": 5.0, "force_limit_n": 15.0, "left_commanding": False, "trips": [],
+            "left_commanding_in_window": False, "trips_in_window": [], "ended_normally": True,
             "end_controller": "hold", "health": {"status": "ok", "message": ""}, "lifted_off": True,
             "session_changes": [],
             "commanding_after_recovery": True,
@@ -35,11 +36,14 @@ def test_robot_checks_catch_steps_forces_silent_stops_and_failed_recovery() -> N
     assert check_continue({**ROBOT_OK, "link_changes": {"dropped": 3}}, "dropped") == []
     assert check_continue({**ROBOT_OK, "max_step_rad": 0.0021})
     assert check_continue({**ROBOT_OK, "peak_force_n": 18.5})
-    assert check_continue({**ROBOT_OK, "trips": [("safety_held", "fri_session: quality FAIR")]})
+    assert check_continue({**ROBOT_OK, "trips_in_window": ["fri_session: quality FAIR"]})
+    assert check_continue({**ROBOT_OK, "left_commanding_in_window": True})
+    assert check_continue({**ROBOT_OK, "ended_normally": False})
     stopped = {**ROBOT_OK, "left_commanding": True, "end_controller": "mirror"}
     check = check_safe_stop(("quality",))
     assert check(stopped)  # no trip, health "ok": an unreported stop fails
     reported = {**stopped, "trips": [("safety_held", "fri_session: quality FAIR")],
+                "trips_in_window": ["fri_session: quality FAIR"],
                 "health": {"status": "error", "message": "FRI commanding ended: quality FAIR"}}
     assert check(reported) == []
     assert check({**reported, "recovery": {"retract": {"accepted": False, "done": False, "reason": "x"}}})
