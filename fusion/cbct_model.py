@@ -246,9 +246,9 @@ def separate_vertebrae(bone: np.ndarray, affine: np.ndarray, params: CbctModelPa
     if not keep.any():
         raise ConfigError("no bone piece large enough for a vertebra; check the threshold")
     distance = ndimage.distance_transform_edt(keep, sampling=spacing_mm)
-    cores = _body_cores(distance, voxel_m3, params)
-    regions = watershed(-distance, cores, mask=keep)
     axis, sign = _superior_index(affine)
+    cores = _body_cores(distance, voxel_m3, params, axis)
+    regions = watershed(-distance, cores, mask=keep)
     ids = [i for i in np.unique(regions) if i > 0]
     heights = ndimage.mean(np.indices(regions.shape)[axis], regions, index=ids)
     out = np.zeros(bone.shape, dtype=np.uint8)
@@ -257,8 +257,31 @@ def separate_vertebrae(bone: np.ndarray, affine: np.ndarray, params: CbctModelPa
     return out
 
 
-def _body_cores(distance: np.ndarray, voxel_m3: float, params: CbctModelParams) -> np.ndarray:
-    """Markers of the vertebral bodies: components of distance > t for a level t (mm).
+def _stacked(labels: np.ndarray, candidates: np.ndarray, sizes: np.ndarray, axis: int) -> np.ndarray:
+    """The candidate cores that stack along the spine axis, as vertebral bodies do.
+
+    Largest first, a core is kept unless most of its extent along the axis lies within the kept
+    ones': a fragment beside a body (a pedicle, a waist of a thin body at a low t) is at the height
+    of that body, a body of its own is not. Without this a 1 mm scan's first t with five cores had
+    L1 in two pieces and L4 and L5 still one, so every label below L1 was a level off.
+    """
+    slices = ndimage.find_objects(labels)
+    kept: list[tuple[int, int]] = []
+    out = []
+    for i in candidates[np.argsort(-sizes[candidates - 1])]:
+        low, high = slices[i - 1][axis].start, slices[i - 1][axis].stop
+        covered = np.zeros(high - low, dtype=bool)
+        for a, b in kept:
+            covered[max(a, low) - low : max(min(b, high) - low, 0)] = True
+        if covered.mean() <= 0.5:
+            kept.append((low, high))
+            out.append(i)
+    return np.asarray(out, dtype=int)
+
+
+def _body_cores(distance: np.ndarray, voxel_m3: float, params: CbctModelParams, axis: int = 2) -> np.ndarray:
+    """Markers of the vertebral bodies: components of distance > t for a level t (mm) that stack
+    along the spine axis (`_stacked`).
 
     With a known count, the first t that yields that many cores (the largest ones). Without, the
     count that persists over the widest range of t (bodies stay separate over a long range; process
@@ -271,7 +294,7 @@ def _body_cores(distance: np.ndarray, voxel_m3: float, params: CbctModelParams) 
         if count == 0:
             break
         sizes = ndimage.sum_labels(np.ones_like(labels), labels, index=np.arange(1, count + 1))
-        big = 1 + np.flatnonzero(sizes >= min_core)
+        big = _stacked(labels, 1 + np.flatnonzero(sizes >= min_core), sizes, axis)
         if params.expected_levels is not None and len(big) >= params.expected_levels:
             big = big[np.argsort(-sizes[big - 1])][: params.expected_levels]
             return np.where(np.isin(labels, big), labels, 0)

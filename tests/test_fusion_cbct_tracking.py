@@ -164,3 +164,19 @@ def test_a_normal_bend_about_the_disc_is_no_translation_and_lateral_bends_are_no
         assert segment["angulation_deg"] == pytest.approx(12.0, abs=1e-6)
         assert segment["criteria_apply"] == (direction == "flexion")
         assert segment["flags"] == {"white_panjabi": False, "dynamic_radiograph": direction == "flexion"}
+
+
+def test_body_cores_stack_along_the_spine_axis() -> None:
+    """A fragment at a body's height (a pedicle, a thin body's waist) is no vertebra of its own: at
+    1 mm the first threshold with five cores once gave L1 two and left L4 and L5 merged."""
+    from scipy import ndimage
+
+    from spinemotion.fusion.cbct_model import _stacked
+
+    grid = np.zeros((20, 20, 100), dtype=np.int32)
+    grid[2:12, 2:12, 0:40] = 1  # a body
+    grid[15:18, 15:18, 10:20] = 2  # a fragment beside it
+    grid[2:12, 2:12, 50:90] = 3  # the next body up
+    grid[15:18, 15:18, 38:52] = 4  # a small piece between them is a level's worth of height: kept
+    sizes = ndimage.sum_labels(np.ones_like(grid), grid, index=np.arange(1, 5))
+    assert sorted(_stacked(grid, np.arange(1, 5), sizes, axis=2).tolist()) == [1, 3, 4]
