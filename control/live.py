@@ -134,6 +134,9 @@ def live_config(opts: LiveOptions, out: Path):
     return config
 
 
+FRI_DROP_SIGNS = ("commanding", "FRI", "fri_", "hold on the tracked vertebra ended")
+
+
 class RearmedLiveTracking:
     """control's LiveTracking for the measured time, re-armed when the FRI session drops out of commanding
     (on a starved 2-core PC the link can miss its 100 ms deadline; the robot then holds until an
@@ -160,8 +163,9 @@ class RearmedLiveTracking:
                 LiveTracking().run(ctx)
                 return
             except ScanError as err:
-                commanding = "commanding" in str(err) or "hold on the tracked vertebra ended" in str(err)
-                if not commanding or self.rearms >= self.MAX_REARMS or deadline - time.monotonic() < 5.0:
+                text = f"{err} {err.trip_reason}"
+                fri = any(k in text for k in FRI_DROP_SIGNS)
+                if not fri or self.rearms >= self.MAX_REARMS or deadline - time.monotonic() < 5.0:
                     raise
                 self.rearms += 1
                 ctx.warn(f"live tracking interrupted ({err}); re-armed, tracking again ({self.rearms})")

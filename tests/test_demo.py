@@ -76,3 +76,27 @@ def test_short_demo_writes_session_results_and_a_self_contained_report(demo) -> 
     html = demo.files["report"].read_text()
     assert html.count("data:image/png;base64,") >= 4  # registration picture, s(t), latency, force
     assert "src=\"http" not in html and "Registration error per vertebra" in html
+
+
+def test_short_soak_measures_memory_fri_drops_and_latency(demo, tmp_path: Path) -> None:
+    """`spinemotion bench soak --minutes 0.3` through a fresh graph with this demo's calibration, model and
+    registration: every figure of the JSON is measured (the goals are the 30-minute soak's to meet)."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "soak.json"
+    cmd = [sys.executable, "-m", "spinemotion", "bench", "soak", "--minutes", "0.3",
+           "--source", str(demo.out), "--out", str(tmp_path / "run"), "--no-record", "--json", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    soak = json.loads(out.read_text())
+    assert soak["scan"]["status"] == "done", soak["scan"]
+    assert {"robot", "perception", "fusion", "us", "mock_us", "mock_kuka"} <= set(soak["memory"])
+    for node, memory in soak["memory"].items():
+        assert memory["samples"] >= 3 and memory["end_mb"] > 10 and memory["cpu_percent"] >= 0, (node, memory)
+    assert isinstance(soak["max_growth_mb"], float)
+    assert soak["fri"]["replies"] > 1000 and 0 <= soak["fri_late_fraction"] <= 1
+    assert all(isinstance(v, int) for v in soak["drops"].values()), soak["drops"]
+    assert soak["tracking_hz"] > 1 and soak["per_minute"] and soak["per_minute"][0]["latency_p99_ms"] > 0
+    assert soak["frame_to_pose_latency_p99_ms"] > 0 and soak["graph_stop_s"] < 10
+    assert all(code == 0 for code in soak["exit_codes"].values()), soak["exit_codes"]
