@@ -171,11 +171,32 @@ class RearmedLiveTracking:
                 ctx.warn(f"live tracking interrupted ({err}); re-armed, tracking again ({self.rearms})")
 
 
+class RobotUp:
+    """Waits for the robot node's first state (a just-started graph on a loaded PC can take minutes to
+    connect FRI) and re-arms it once if it does not command, before the calibration check's 30 s."""
+
+    name, weight, direction = "robot_up", 0.1, ""
+
+    def __init__(self, timeout_s: float = 180.0) -> None:
+        self.timeout_s = timeout_s
+
+    def run(self, ctx) -> None:
+        from spinemotion.control.demo import EnsureCommanding
+        from spinemotion.control.protocol import ScanError
+
+        deadline = time.monotonic() + self.timeout_s
+        while ctx.robot.state is None:
+            if time.monotonic() > deadline:
+                raise ScanError(f"no robot/state within {self.timeout_s:.0f} s of the graph coming up")
+            ctx.control.sleep(0.2)
+        EnsureCommanding("calibration_check").run(ctx)
+
+
 def live_steps() -> list:
     """The protocol's steps that live tracking needs: the rig ready, the model, neutral, the hold."""
     from spinemotion.control.steps import BendPhantom, CalibrationCheck, LoadModel
 
-    return [CalibrationCheck(), LoadModel(), BendPhantom("neutral"), RearmedLiveTracking()]
+    return [RobotUp(), CalibrationCheck(), LoadModel(), BendPhantom("neutral"), RearmedLiveTracking()]
 
 
 def run_live(opts: LiveOptions, progress: Callable[[str], None] | None = None,
