@@ -25,65 +25,76 @@ SWEEP_SPEED = 0.02               # m/s, RobotRig.sweep_request's
 ATTRIBUTION_S = 0.5              # after a fault ends, what happens within this is the fault's doing
 
 
+FRI_COUNTERS = ("lost_packets", "timeouts", "late_replies", "decode_errors", "duplicates", "stale")
+
+
+def start_sweep_in_contact(rig: RobotRig, fault_s: float) -> dict[str, Any]:
+    """A sweep lasting the fault plus a second, up to the moment it sweeps in contact. A sweep that the
+    loaded machine spoiled before any fault is started once more (recorded in `setup_failures`)."""
+    setup: dict[str, Any] = {"setup_failures": []}
+    for _ in range(2):
+        rig.settle()
+        setup["link0"] = dict(rig.emulator.stats(reset=True)["link"])  # and a fresh command log
+        setup["first_scan"], setup["t0"] = len(rig.scan), time.monotonic()
+        half = 0.5 * SWEEP_SPEED * (fault_s + 1.0)
+        started = rig.call("sweep", rig.sweep_request(half, -half))
+        setup["in_contact"] = started.accepted and wait_for(lambda: rig.controller() == "sweep/sweep", 20.0)
+        if setup["in_contact"]:
+            break
+        trips = [s.trip_reason for s in rig.scan[setup["first_scan"]:] if s.trip_reason]
+        setup["setup_failures"].append(f"no contact before the fault: {started.reason or rig.last_state()}; "
+                                       f"trips {trips}")
+    return setup
+
+
 def sweep_under_fault(rig: RobotRig, inject: Callable[[RobotRig], None], clear: Callable[[RobotRig], None],
                       fault_s: float) -> dict[str, Any]:
-    """Starts a sweep, injects the fault once the probe sweeps in contact, clears it after `fault_s`,
-    lets the sweep end (or not), then recovers as an operator would. Returns the observations."""
-    setup_failures: list[str] = []
-    for _ in range(2):  # before any fault: a sweep that a loaded machine spoiled is started once more
-        rig.settle()
-        link0 = dict(rig.emulator.stats(reset=True)["link"])  # and a fresh command log for this case
-        first_scan, t0 = len(rig.scan), time.monotonic()
-        half = 0.5 * SWEEP_SPEED * (fault_s + 1.0)   # the sweep outlasts the fault by a second
-        started = rig.call("sweep", rig.sweep_request(half, -half))
-        in_contact = started.accepted and wait_for(lambda: rig.controller() == "sweep/sweep", 20.0)
-        if in_contact:
-            break
-        trips = [s.trip_reason for s in rig.scan[first_scan:] if s.trip_reason]
-        setup_failures.append(f"no contact before the fault: {started.reason or rig.last_state()}; "
-                              f"trips {trips}")
+    """Injects the fault once the probe sweeps in contact, clears it after `fault_s`, lets the sweep end
+    (or not), observes, then recovers as an operator would (reset if needed, retract)."""
+    setup = start_sweep_in_contact(rig, fault_s)
     t_fault, t_fault_ns = time.monotonic(), time.time_ns()
     inject(rig)
     time.sleep(fault_s)
     clear(rig)
-    # What the fault caused happens while it acts or within the controller's quality window after it;
-    # a drop seconds later on this shared machine is another machine's load, reported apart.
-    window_end, window_end_ns = time.monotonic() + ATTRIBUTION_S, time.time_ns() + int(ATTRIBUTION_S * 1e9)
+    # What the fault caused happens while it acts or within the controller's quality window after it; a
+    # drop seconds later on this shared machine is other processes' load, reported but not attributed.
+    window = (t_fault, time.monotonic() + ATTRIBUTION_S,
+              t_fault_ns, time.time_ns() + int(ATTRIBUTION_S * 1e9))
     ended = wait_for(lambda: not rig.commanding() or rig.controller() in (*IDLE_CONTROLLERS, "tripped"), 15.0)
     t_end_ns = time.time_ns()
     wait_for(lambda: bool(rig.health) and rig.health[-1].stamp_ns > t_end_ns, 2.5)  # health: 1 Hz
-    stats = rig.emulator.stats()
-    log = rig.emulator.commands()
-    trips = [(s.status, s.trip_reason) for s in rig.scan[first_scan:] if s.trip_reason]
-    trips_stamped = [(s.stamp_ns, s.trip_reason) for s in rig.scan[first_scan:] if s.trip_reason]
-    health = rig.health[-1] if rig.health else None
-    observed = {
-        "in_contact_before_fault": in_contact, "setup_failures": setup_failures, "sweep_ended": ended,
-        "end_controller": rig.controller(), "end_commanding": rig.commanding(),
-        "session_changes": [(round(t - t_fault, 3), s, c) for t, s, c in rig.sessions if t >= t_fault][:12],
-        "left_commanding": any(s != 4 for t, s, _ in rig.sessions if t >= t_fault) or not rig.commanding(),
-        "left_commanding_in_window": any(s != 4 for t, s, _ in rig.sessions if t_fault <= t <= window_end),
-        "ended_normally": any(s == 4 and c in IDLE_CONTROLLERS for t, s, c in rig.sessions if t > t_fault),
-        "trips": trips[:6],
-        "trips_in_window": [r for st, r in trips_stamped if t_fault_ns <= st <= window_end_ns][:6],
-        "health": {"status": health.status, "message": health.message} if health else None,
-        "controller_error": stats["error"],
-        "commands_received": len(log),
-        "max_step_rad": max_command_step(log),
-        "max_joint_step_rad": rig.max_joint_step,
-        "peak_force_n": round(max((f for t, f in rig.force_truth if t >= t0), default=0.0), 2),
-        "force_limit_n": rig.max_force_n,
-        "link_changes": {k: v - link0.get(k, 0) for k, v in stats["link"].items() if v != link0.get(k, 0)},
-        "fri_counters": rig.health[-1].counters and {k: v for k, v in rig.health[-1].counters.items()
-                                                     if k in ("lost_packets", "timeouts", "late_replies",
-                                                              "decode_errors", "duplicates", "stale")}
-        if rig.health else {},
-    }
+    observed = {"in_contact_before_fault": setup["in_contact"], "setup_failures": setup["setup_failures"],
+                "sweep_ended": ended, **observe(rig, setup, window)}
     observed["recovery"] = rig.recover()
     time.sleep(0.2)
     observed["lifted_off"] = float(abs(rig.emulator.stats()["force_R"][2])) == 0.0
     observed["commanding_after_recovery"] = rig.commanding()
     return observed
+
+
+def observe(rig: RobotRig, setup: dict[str, Any], window: tuple[float, float, int, int]) -> dict[str, Any]:
+    """What the robot node reported and the emulator received and felt since the case began."""
+    t_fault, t_window_end, ns_fault, ns_window_end = window
+    stats, log = rig.emulator.stats(), rig.emulator.commands()
+    scan = [s for s in rig.scan[setup["first_scan"]:] if s.trip_reason]
+    health = rig.health[-1] if rig.health else None
+    link0 = setup["link0"]
+    return {
+        "end_controller": rig.controller(), "end_commanding": rig.commanding(),
+        "session_changes": [(round(t - t_fault, 3), s, c) for t, s, c in rig.sessions if t >= t_fault][:12],
+        "left_commanding": any(s != 4 for t, s, _ in rig.sessions if t >= t_fault) or not rig.commanding(),
+        "left_commanding_in_window": any(s != 4 for t, s, _ in rig.sessions if t_fault <= t <= t_window_end),
+        "ended_normally": any(s == 4 and c in IDLE_CONTROLLERS for t, s, c in rig.sessions if t > t_fault),
+        "trips": [(s.status, s.trip_reason) for s in scan][:6],
+        "trips_in_window": [s.trip_reason for s in scan if ns_fault <= s.stamp_ns <= ns_window_end][:6],
+        "health": {"status": health.status, "message": health.message} if health else None,
+        "controller_error": stats["error"], "commands_received": len(log),
+        "max_step_rad": max_command_step(log), "max_joint_step_rad": rig.max_joint_step,
+        "peak_force_n": round(max((f for t, f in rig.force_truth if t >= setup["t0"]), default=0.0), 2),
+        "force_limit_n": rig.max_force_n,
+        "link_changes": {k: v - link0.get(k, 0) for k, v in stats["link"].items() if v != link0.get(k, 0)},
+        "fri_counters": {k: v for k, v in health.counters.items() if k in FRI_COUNTERS} if health else {},
+    }
 
 
 def common_checks(o: dict) -> list[str]:
