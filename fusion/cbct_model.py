@@ -326,12 +326,18 @@ def surface(
     """
     from skimage.measure import marching_cubes
 
-    solid = ndimage.binary_fill_holes(region)
+    # Work in the vertebra's own box (a few voxels beyond the dilation below): the same result as on
+    # the whole volume, at a fraction of its morphology's cost.
+    found = ndimage.find_objects(region.astype(np.uint8))
+    if not found:
+        raise ConfigError("a vertebra's region is empty")
+    box = tuple(slice(max(s.start - 5, 0), min(s.stop + 5, n))
+                for s, n in zip(found[0], region.shape, strict=True))
+    solid = ndimage.binary_fill_holes(region[box])
     near = ndimage.binary_dilation(solid, iterations=2)
-    field = np.where(near, data.astype(np.float32), np.float32(threshold - 1000.0))
+    field = np.where(near, data[box].astype(np.float32), np.float32(threshold - 1000.0))
     field[ndimage.binary_erosion(solid, iterations=1)] = np.float32(threshold + 1000.0)
-    box = [slice(max(s.start - 2, 0), s.stop + 2) for s in ndimage.find_objects(near.astype(np.uint8))[0]]
-    sub = np.pad(field[tuple(box)], 1, constant_values=threshold - 1000.0)
+    sub = np.pad(field, 1, constant_values=threshold - 1000.0)
     verts, faces, _, _ = marching_cubes(sub, level=threshold)
     verts += np.array([b.start for b in box]) - 1.0
     # skimage winds its triangles inward (its returned normals point out, the faces' do not), and a
