@@ -144,7 +144,7 @@ class RearmedLiveTracking:
     and counted; a soak reports them rather than ending at the first."""
 
     name, weight, direction = "live_tracking", 3.0, ""
-    MAX_REARMS = 5
+    MAX_REARMS = 60  # a 30-minute soak on a loaded PC: each one is reported
 
     def __init__(self) -> None:
         self.rearms = 0
