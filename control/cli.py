@@ -121,7 +121,7 @@ def register(groups) -> None:
         long: bool = typer.Option(True, "--long/--short", help="Long faults and more cycles (default), "
                                                                "or the short versions tests/faults runs."),
         case: list[str] = typer.Option([], "--case", help="Only these cases or rigs (robot, robot_ft, "
-                                                          "tracker, us, ft, launcher, link); repeatable."),
+                                                          "tracker, tracker_tcp, us, ft, launcher, link)."),
         repeats: int = typer.Option(3, "--repeats", min=1, max=20, help="Runs of each case (all must pass)."),
     ) -> None:
         """The fault matrix (docs/faults.md): every injected fault, its expected and observed outcome."""

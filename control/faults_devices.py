@@ -86,7 +86,6 @@ class TrackerRig(SensorRig):
         from spinemotion.config import NodeSpec, TrackerConfig, TrackerTool
         from spinemotion.geometry import make_T
         from spinemotion.mock_hw.tracker.emulator import Marker, NdiEmulator
-        from spinemotion.mock_hw.tracker.servers import PtyServer
 
         folder = Path(stack.enter_context(TemporaryDirectory(prefix="faults-ndi-")))
         poses = {"probe": make_T(np.eye(3), [0.05, 0.0, 1.5]),  # inside the camera's volume (O)
@@ -94,10 +93,15 @@ class TrackerRig(SensorRig):
         markers = [Marker(name, f"{i + 1:02X}", f"SM-{name.upper()}", lambda T=T: T)
                    for i, (name, T) in enumerate(poses.items())]
         self.emulator = NdiEmulator(markers, camera_rate_hz=60.0)
-        server = stack.enter_context(PtyServer(self.emulator, link=folder / "ndi"))
+        self.server = server = stack.enter_context(self._server(folder))
         self.config.tracker = TrackerConfig(url=server.url, rate_hz=50,
                                             tools=[TrackerTool(name="probe"), TrackerTool(name="reference")])
         self.config.nodes = [NodeSpec(name="tracker", args={"reply_format": "tx", "timeout_s": 0.3})]
+
+    def _server(self, folder: Path) -> Any:
+        from spinemotion.mock_hw.tracker.servers import PtyServer
+
+        return PtyServer(self.emulator, link=folder / "ndi")
 
     def _entry(self) -> Callable:
         from spinemotion.drivers.tracker.node import run
@@ -106,6 +110,15 @@ class TrackerRig(SensorRig):
 
     def good(self, msg: TrackerTools) -> bool:
         return len(msg.tools) == 2 and all(t.status == 0 for t in msg.tools)
+
+
+class TrackerTcpRig(TrackerRig):
+    """The tracker over TCP (a Vega's port 8765 on a rig; pyserial's socket:// URL in the driver)."""
+
+    def _server(self, folder: Path) -> Any:
+        from spinemotion.mock_hw.tracker.servers import TcpServer
+
+        return TcpServer(self.emulator)
 
 
 class UsRig(SensorRig):
@@ -147,7 +160,7 @@ class FtRig(SensorRig):
         load = (np.array([0.0, 0.0, -self.FORCE_N]), np.zeros(3))  # a probe pressing 5 N, sensor frame
         self.emulator = FtSensorModel(lambda: load, c.node_id, c.counts_per_newton, c.counts_per_newton_metre,
                                       FtFaults(noise_N=0.01, noise_Nm=0.0002))
-        stack.enter_context(SocketcandServer(self.emulator, c.port, c.channel))
+        self.server = stack.enter_context(SocketcandServer(self.emulator, c.port, c.channel))
 
     def _entry(self) -> Callable:
         from spinemotion.drivers.ft.node import run
@@ -238,6 +251,11 @@ def tracker_cases() -> list[FaultCase]:
             expected="degrade", check=degrade_check("tracker_device_errors"),
             why="a device error while tracking is counted and the frame skipped; tracking goes on",
             inject=lambda rig, long: sensor_fault(rig, lambda e: e.fail_next(0x0D, 9 if long else 3), 0.5)),
+        FaultCase(
+            name="tracker_tcp_disconnect", rig="tracker_tcp", fault="a Vega (TCP) drops the connection",
+            expected="degrade", check=degrade_check("tracker_reconnects"),
+            why="the driver reconnects and re-initialises tracking (counted); tool poses resume",
+            inject=lambda rig, long: sensor_fault(rig, lambda e: rig.server.disconnect(), 0.5)),
     ]
 
 
@@ -290,7 +308,12 @@ def ft_cases() -> list[FaultCase]:
             why="bus-off is counted and reported, the driver reopens the bus; samples resume",
             inject=lambda rig, long: sensor_fault(rig, lambda e: e.bus_off_for(3.0 if long else 1.5),
                                                   3.0 if long else 1.5)),
+        FaultCase(
+            name="can_disconnect", rig="ft", fault="the socketcand connection dropped (daemon restarted)",
+            expected="degrade", check=degrade_check("ft_reconnects"),
+            why="the driver reopens the bus with back-off (counted); samples resume",
+            inject=lambda rig, long: sensor_fault(rig, lambda e: rig.server.disconnect_all(), 0.5)),
     ]
 
 
-DEVICE_RIGS = {"tracker": TrackerRig, "us": UsRig, "ft": FtRig}
+DEVICE_RIGS = {"tracker": TrackerRig, "tracker_tcp": TrackerTcpRig, "us": UsRig, "ft": FtRig}
