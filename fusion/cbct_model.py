@@ -250,11 +250,10 @@ def separate_vertebrae(bone: np.ndarray, affine: np.ndarray, params: CbctModelPa
     cores = _body_cores(distance, voxel_m3, params, axis)
     regions = watershed(-distance, cores, mask=keep)
     ids = [i for i in np.unique(regions) if i > 0]
-    heights = ndimage.mean(np.indices(regions.shape)[axis], regions, index=ids)
-    out = np.zeros(bone.shape, dtype=np.uint8)
-    for rank, i in enumerate(np.array(ids)[np.argsort(-sign * np.asarray(heights))], start=1):
-        out[regions == i] = rank
-    return out
+    heights = [c[axis] for c in ndimage.center_of_mass(regions > 0, regions, index=ids)]
+    rank_of = np.zeros(int(regions.max()) + 1, dtype=np.uint8)
+    rank_of[np.array(ids)[np.argsort(-sign * np.asarray(heights))]] = np.arange(1, len(ids) + 1)
+    return rank_of[regions]  # one pass over the volume instead of one per vertebra
 
 
 def _stacked(labels: np.ndarray, candidates: np.ndarray, sizes: np.ndarray, axis: int) -> np.ndarray:
