@@ -134,7 +134,8 @@ def live_config(opts: LiveOptions, out: Path):
     return config
 
 
-FRI_DROP_SIGNS = ("commanding", "FRI", "fri_", "hold on the tracked vertebra ended")
+# an FRI drop, and its aftermath (the interrupted attempt's sweep still running when the next starts)
+RETRY_SIGNS = ("commanding", "FRI", "fri_", "hold on the tracked vertebra ended", "a sweep is in progress")
 
 
 class RearmedLiveTracking:
@@ -164,11 +165,12 @@ class RearmedLiveTracking:
                 return
             except ScanError as err:
                 text = f"{err} {err.trip_reason}"
-                fri = any(k in text for k in FRI_DROP_SIGNS)
-                if not fri or self.rearms >= self.MAX_REARMS or deadline - time.monotonic() < 5.0:
+                retry = any(k in text for k in RETRY_SIGNS)
+                if not retry or self.rearms >= self.MAX_REARMS or deadline - time.monotonic() < 5.0:
                     raise
                 self.rearms += 1
                 ctx.warn(f"live tracking interrupted ({err}); re-armed, tracking again ({self.rearms})")
+                ctx.control.sleep(2.0)  # the retract of the interrupted attempt ends its sweep first
 
 
 class RobotUp:
