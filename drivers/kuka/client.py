@@ -41,6 +41,7 @@ log = logging.getLogger(__name__)
 
 COMMANDING = (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE)
 STATS_RING = 1 << 16
+FULL_GC_EVERY = 12  # young collections per full one: every 12 s at 1 kHz, every minute at the mock rig's 5 ms
 
 
 @dataclass
@@ -193,8 +194,12 @@ class FriClient:
                 if max_cycles is not None and self.stats.cycles - start_cycles >= max_cycles:
                     return
                 if self.step() and self.stats.replies % self.gc_every == 0:
-                    # right after a send, young generations only: tens of microseconds
-                    gc.collect(1 if self.stats.replies % (10 * self.gc_every) == 0 else 0)
+                    # right after a send, young generations only: tens of microseconds; and every
+                    # FULL_GC_EVERY of those the oldest too (only what was made since the freeze):
+                    # with automatic GC off process-wide, cyclic garbage that reached generation 2
+                    # was never freed (the robot node grew 11 MB/min in a soak)
+                    k = self.stats.replies // self.gc_every
+                    gc.collect(2 if k % FULL_GC_EVERY == 0 else 1 if k % 10 == 0 else 0)
 
     def step(self) -> bool:
         """Receives one monitoring message and answers it; False when none came or it was dropped."""
