@@ -182,6 +182,8 @@ def ft_fault_in_contact(rig: ForceRig, inject, fault_s: float) -> dict:
     }
     reply = rig.call("retract", SimpleRequest(stamp_ns=time.time_ns(), reason="fault matrix: recover"), 30.0)
     out["retract_after"] = {"accepted": reply.accepted, "done": reply.done, "reason": reply.reason}
+    out["commanding_before_new_sweep"] = rig.commanding()
+    rig.settle()  # as an operator: reset if the loaded machine cost the FRI session meanwhile (recorded)
     again = rig.call("sweep", rig.sweep_request(0.01, -0.01))   # the sensor is back: scanning works
     out["new_sweep_accepted"] = again.accepted
     wait_for(lambda: rig.controller() not in IDLE_CONTROLLERS, 5.0)
