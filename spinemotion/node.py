@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import faulthandler
 import logging
 import os
 import resource
@@ -80,9 +81,12 @@ def run_node(name: str, config: RigConfig) -> None:
     def on_signal(signum: int, _frame: object) -> None:
         log.info("%s: %s, stopping", name, signal.Signals(signum).name)
         stop.set()
+        # a node that is not out in 3 s (the launcher kills at 5 s) says where it is stuck
+        faulthandler.dump_traceback_later(3.0, exit=False)
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     log.info("%s: starting (rig %s, pid %d)", name, config.rig, os.getpid())
     entry(config, name, stop)
+    faulthandler.cancel_dump_traceback_later()
     log.info("%s: stopped", name)
