@@ -101,6 +101,9 @@ MODEL_SOURCE = typer.Option(
     "mesh", "--model-source", help="mesh (the phantom's meshes) or cbct (simulated CBCT, extracted)"
 )
 JSON_OUT = typer.Option(None, "--json", help="also write the JSON result here")
+SWEEP_FRAME_MM = typer.Option(
+    1.0, "--sweep-frame-mm", help="e2e path: mm between the sweep's B-mode frames (frame count)"
+)
 
 
 def register(groups) -> None:
@@ -164,6 +167,7 @@ def register(groups) -> None:
         path: str = PATH,
         model_source: str = MODEL_SOURCE,
         segmenter: str = SEGMENTER,
+        sweep_frame_mm: float = SWEEP_FRAME_MM,
         figures: Path | None = typer.Option(None, "--figures", help="write a PNG per direction"),
         params_file: Path | None = typer.Option(None, "--params"),
         json_out: Path | None = JSON_OUT,
@@ -173,7 +177,8 @@ def register(groups) -> None:
         from spinemotion.fusion.evaluation import paper_table, run_registration
 
         settings = _settings(
-            anatomy, seeds, max_bend_deg, directions, noise, path, model_source, segmenter=segmenter
+            anatomy, seeds, max_bend_deg, directions, noise, path, model_source, segmenter=segmenter,
+            sweep_frame_spacing_m=sweep_frame_mm * 1e-3,
         )
         result = run_registration(settings, load_params(params_file))
         if figures is not None:
@@ -196,6 +201,7 @@ def register(groups) -> None:
         model_source: str = MODEL_SOURCE,
         segmenter: str = SEGMENTER,
         flow: str | None = FLOW,
+        sweep_frame_mm: float = SWEEP_FRAME_MM,
         fractions: str = typer.Option("0.3,0.6,0.85", "--fractions", help="intermediate bends"),
         frame_rate_hz: float = typer.Option(30.0, "--frame-rate", help="live frames per second"),
         bend_duration_s: float = typer.Option(
@@ -220,6 +226,7 @@ def register(groups) -> None:
             flow=flow or _configured_flow(),
             fractions=[float(f) for f in parse_list(fractions)],
             frame_rate_hz=frame_rate_hz,
+            sweep_frame_spacing_m=sweep_frame_mm * 1e-3,
             bend_duration_s=bend_duration_s,
         )
         result = run_motion(settings, load_params(params_file))

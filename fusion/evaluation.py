@@ -62,6 +62,7 @@ class EvalSettings(BaseModel):
     flow: str = Field("dis", pattern="^(raft|dis)$")  # e2e path only; perception's configured default
     model_source: str = Field("mesh", pattern="^(cbct|mesh)$")  # the phantom's meshes, or a simulated CBCT
     cbct_spacing_m: float = Field(1.0e-3, gt=0)
+    sweep_frame_spacing_m: float = Field(1.0e-3, gt=0)  # e2e path: B-mode frames every this much
     fractions: list[float] = Field(default_factory=lambda: [0.3, 0.6, 0.85])  # motion: intermediate bends
     intermediate_fraction: float = Field(0.5, gt=0, lt=1)  # the paper's variant
     flow_noise_m: float = Field(0.05e-3, ge=0)  # white noise of the integrated displacement per frame
@@ -222,6 +223,7 @@ def sweep_cloud(
             rng,
             model.T_C_L0,
             segmenter=settings.segmenter,
+            frame_spacing=settings.sweep_frame_spacing_m,
             seed=phantom.seed,
         )
     return sim.simulate_sweep(phantom, poses_P, rig, perturbation, rng), {"path": "direct"}
