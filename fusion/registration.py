@@ -86,6 +86,7 @@ class RegistrationParams(BaseModel):
     )
     relabel_margin: float = Field(2e-3, gt=0)  # move a point to a vertebra this much closer
     assign_distance: float = Field(4e-3, gt=0)  # give unlabelled points to a vertebra this close
+    neutral_label_distance: float = Field(15e-3, gt=0)  # unlabelled input: nearest neutral vertebra
     chain: ChainCorrectionParams = Field(default_factory=ChainCorrectionParams)
     coarse: CoarseParams = Field(default_factory=CoarseParams)
     icp: IcpParams = Field(default_factory=IcpParams)
@@ -167,6 +168,29 @@ def model_targets(
 
 def split_by_level(cloud: LabelledCloud, levels: tuple[str, ...]) -> dict[str, np.ndarray]:
     return {level: cloud.of_level(i) for i, level in enumerate(levels, start=1)}
+
+
+def label_unlabelled(
+    cloud: LabelledCloud, model: SpineModel, targets: dict[str, SurfaceTarget], max_distance: float
+) -> tuple[LabelledCloud, int]:
+    """Gives points without a label the level of the nearest neutral vertebra within `max_distance`.
+
+    Perception labels a sweep only once a model is on `fusion/vertebrae`; a cloud without labels
+    (an earlier recording, a rig without that step) still registers: the fixed bottom vertebra has
+    not moved, so its points are labelled right for the chain correction, and coarse alignment and
+    relabelling do not trust the moving levels' labels anyway.
+    """
+    todo = np.flatnonzero(cloud.labels == UNLABELLED)
+    if len(todo) == 0:
+        return cloud, 0
+    dist = np.stack(
+        [targets[lv].match(cloud.points[todo], model.T_C_L0[lv], max_distance)[0] for lv in model.levels],
+        axis=1,
+    )
+    near = np.isfinite(dist.min(axis=1))
+    labels = cloud.labels.copy()
+    labels[todo[near]] = np.argmin(dist[near], axis=1) + 1
+    return LabelledCloud(cloud.points, labels), int(near.sum())
 
 
 def correct_chain(
@@ -413,6 +437,7 @@ def register(
     timings["prepare"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
+    cloud, neutral_labelled = label_unlabelled(cloud, model, targets, params.neutral_label_distance)
     by_level = split_by_level(cloud, model.levels)
     E, chain_report = correct_chain(model, seen[model.fixed], by_level[model.fixed], params.chain)
     cloud = cloud.transformed(inv(E))
@@ -450,7 +475,7 @@ def register(
     timings["quality"] = time.perf_counter() - clock
     timings["total"] = sum(timings.values())
     reports = {
-        "chain": chain_report,
+        "chain": {**chain_report, "labelled_from_neutral": neutral_labelled},
         "coarse": {**coarse_report, "relabelled": moved, "x6": x6.tolist()},
         "icp": icp_reports,
         "fit": fit_report,

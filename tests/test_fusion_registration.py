@@ -151,3 +151,23 @@ def test_icp_does_not_slide_along_directions_the_points_barely_pin() -> None:
         slide[ratio] = abs(float(T[0, 3]))
     assert slide[IcpParams().degeneracy_ratio] < 0.2e-3, slide
     assert slide[0.0] > 0.5e-3, slide
+
+
+def test_an_unlabelled_cloud_registers_as_well() -> None:
+    """A sweep recorded before any model was on the bus has no vertebra labels: fusion labels it."""
+    settings = EvalSettings(anatomy=ANATOMY, seeds=[6], directions=["left_lateral"], noise="realistic")
+    _, _, world = registration_trial(settings, 6, "left_lateral")
+    from spinemotion.fusion import simulated as sim
+    from spinemotion.fusion.evaluation import score
+
+    cloud = sim.simulate_sweep(
+        world["phantom"], world["poses_P"], world["rig"], world["perturbation"], np.random.default_rng(6)
+    )
+    bare = LabelledCloud(cloud.points, np.zeros(len(cloud), dtype=int))
+    offset = world["perturbation"].T_coarse_offset
+    result = register(world["model"], bare, "left_lateral", initial_offset=offset)
+    errors = score(world["phantom"], world["rig"], world["poses_P"], world["model"], result.poses)
+    labelled = result.reports["chain"]["labelled_from_neutral"]
+    assert labelled > 0.9 * len(result.cloud), (labelled, len(result.cloud))
+    median = float(np.median(np.concatenate(list(errors.values()))))
+    assert median < 1.0e-3, (median, result.reports["coarse"])
