@@ -54,19 +54,25 @@ def test_short_demo_runs_the_protocol_through_the_node_graph(demo) -> None:
     assert any(d["contact_mean_N"] > 1.0 for d in results["forces"].values()), results["forces"]
 
 
-# Measured on the 2-core VM (issue 9's closing note): end-to-end registration median 2.6-2.8 mm and
-# tracking at 1-2 Hz, against the goals below. Strict: this fails the suite the day the goals are met,
-# so that the marker is removed then.
-@pytest.mark.xfail(strict=True, reason="end-to-end goals not met yet: registration median ~2.6 mm "
-                                       "(goal 1.0), tracking ~2 Hz (goal 30 Hz)")
 def test_short_demo_meets_the_fusion_goals(demo) -> None:
+    """Registration and live-tracking accuracy through the whole chain, scored against the simulator."""
     registration = demo.results["registration"]["overall"]
     assert registration["median_mm"] <= REGISTRATION_MEDIAN_MM, registration
     assert registration["mean_mm"] <= REGISTRATION_MEAN_MM, registration
     tracking = demo.results["tracking"]
-    assert tracking["tracking_hz"] > 10.0
+    assert tracking["poses_messages"] > 10, tracking.get("error")
     assert tracking["overall"]["median_mm"] <= MOTION_MEDIAN_MM, tracking["overall"]
-    assert 0 < tracking["frame_to_pose_latency_p50_ms"] < 1000.0
+
+
+# The rate goal of issue 9 (every 30 Hz frame tracked, frame -> poses p95 <= 50 ms). Measured on the 2-core
+# VM with the graph's 13 processes: 2-12 Hz, p95 0.2-0.5 s (docs/live_tracking.md). Strict: this fails
+# the suite on the day a machine meets the goal, so that the marker is removed then.
+@pytest.mark.xfail(strict=True, reason="live tracking below the 30 Hz frame rate on 2 shared cores "
+                                       "(measured 2-12 Hz, p95 0.2-0.5 s)")
+def test_short_demo_tracks_every_frame_within_50_ms(demo) -> None:
+    tracking = demo.results["tracking"]
+    assert tracking["tracking_hz"] >= 29.0, tracking["tracking_hz"]
+    assert tracking["frame_to_pose_latency_p95_ms"] <= 50.0, tracking["frame_to_pose_latency_p95_ms"]
 
 
 def test_short_demo_writes_session_results_and_a_self_contained_report(demo) -> None:
