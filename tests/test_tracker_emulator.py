@@ -185,3 +185,13 @@ def test_vega_over_tcp_and_reconnect_after_disconnect(emulator):
             tracker.read_frame()
         assert tracker.read_frame().tool("reference").state == ToolState.OK
         assert tracker.counters.reconnects == 1
+
+
+def test_device_gone_is_unavailable_and_shutdown_still_clean(emulator, tmp_path):
+    """The emulator (the USB adapter, on a rig) goes away first: a pty then fails tcflush with
+    termios.error, which is no OSError; it must read as an unavailable device, never crash shutdown."""
+    with PtyServer(emulator, link=tmp_path / "ndi-gone") as server:
+        tracker = NdiTracker(server.url, TOOLS, baud=115200, timeout_s=0.3)
+    with pytest.raises(DeviceUnavailableError, match="write failed"):
+        tracker.read_frame()
+    tracker.shutdown()  # no exception

@@ -10,6 +10,7 @@ PINIT, PENA), map handles to the configured tools, TSTART. Then one TX or BX per
 from __future__ import annotations
 
 import logging
+import termios
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +29,8 @@ from spinemotion.errors import (
 )
 
 log = logging.getLogger(__name__)
+# what a port that went away raises: a pty's tcflush gives termios.error, which is no OSError
+PORT_ERRORS = (serial.SerialException, OSError, termios.error)
 
 START_BAUD = 9600
 PVWR_CHUNK = 64  # bytes of tool definition per PVWR
@@ -174,7 +177,7 @@ class NdiTracker(Tracker):
         try:
             port.reset_input_buffer()  # a late reply to a timed-out command must not pass as this one's
             port.write(protocol.encode_command(name, params))
-        except (serial.SerialException, OSError) as err:
+        except PORT_ERRORS as err:
             raise DeviceUnavailableError(f"tracker {self.url}: write failed: {err}") from err
 
     def _read_ascii(self, name: str) -> str:
@@ -184,7 +187,7 @@ class NdiTracker(Tracker):
     def _read_until_cr(self, name: str) -> bytes:
         try:
             raw = self._require_port().read_until(protocol.CR)
-        except (serial.SerialException, OSError) as err:
+        except PORT_ERRORS as err:
             raise DeviceUnavailableError(f"tracker {self.url}: read failed: {err}") from err
         if not raw.endswith(protocol.CR):
             raise DeviceTimeoutError(f"tracker {self.url}: no complete reply to {name} within "
@@ -194,7 +197,7 @@ class NdiTracker(Tracker):
     def _read_exact(self, n: int, name: str) -> bytes:
         try:
             data = self._require_port().read(n)
-        except (serial.SerialException, OSError) as err:
+        except PORT_ERRORS as err:
             raise DeviceUnavailableError(f"tracker {self.url}: read failed: {err}") from err
         if len(data) != n:
             raise DeviceTimeoutError(f"tracker {self.url}: {name} reply cut short ({len(data)}/{n} bytes)")
@@ -266,7 +269,7 @@ class NdiTracker(Tracker):
                 port.reset_input_buffer()
                 port.write(protocol.encode_command("TSTOP"))
                 port.read_until(protocol.CR)
-        except (serial.SerialException, OSError):
-            log.debug("tracker %s: TSTOP on close failed", self.url, exc_info=True)
+        except PORT_ERRORS:
+            log.debug("tracker %s: TSTOP on close failed (device gone?)", self.url, exc_info=True)
         finally:
             port.close()
