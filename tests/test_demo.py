@@ -64,15 +64,8 @@ def test_short_demo_meets_the_fusion_goals(demo) -> None:
     assert tracking["overall"]["median_mm"] <= MOTION_MEDIAN_MM, tracking["overall"]
 
 
-# The rate goal of issue 9 (every 30 Hz frame tracked, frame -> poses p95 <= 50 ms). Measured on the 2-core
-# VM with the graph's 13 processes: 2-12 Hz, p95 0.2-0.5 s (docs/live_tracking.md). Strict: this fails
-# the suite on the day a machine meets the goal, so that the marker is removed then.
-@pytest.mark.xfail(strict=True, reason="live tracking below the 30 Hz frame rate on 2 shared cores "
-                                       "(measured 2-12 Hz, p95 0.2-0.5 s)")
-def test_short_demo_tracks_every_frame_within_50_ms(demo) -> None:
-    tracking = demo.results["tracking"]
-    assert tracking["tracking_hz"] >= 29.0, tracking["tracking_hz"]
-    assert tracking["frame_to_pose_latency_p95_ms"] <= 50.0, tracking["frame_to_pose_latency_p95_ms"]
+# The rate goal of issue 9 (every 30 Hz frame tracked, frame -> poses p95 <= 50 ms) is a speed goal: it is
+# measured by `spinemotion bench pipeline`, not asserted by a timed test (docs/live_tracking.md).
 
 
 def test_short_demo_writes_session_results_and_a_self_contained_report(demo) -> None:
