@@ -112,7 +112,17 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
             if tuple(v.level for v in msg.vertebrae) != pipeline.levels:  # tracking repeats the levels
                 models.put({v.level: pose_matrix(v.T_C_L) for v in msg.vertebrae})
 
-        bus.subscriber("us/frame", UsFrame, frames.put)
+        def on_frame(msg: UsFrame) -> None:
+            # a malformed frame is counted here, where every frame passes: in the hand-over it could be
+            # replaced by the next one before the worker looked at it
+            if msg.width == 0 or len(msg.data) != msg.width * msg.height:
+                counters["decode_errors"] += 1
+                bus.rate_log.warning("frame", "%s: dropped frame %d: %d bytes for %dx%d", name,
+                                     msg.frame_counter, len(msg.data), msg.width, msg.height)
+                return
+            frames.put(msg)
+
+        bus.subscriber("us/frame", UsFrame, on_frame)
         bus.subscriber("robot/state", RobotState, on_state)
         bus.subscriber("fusion/vertebrae", VertebraPoses, on_vertebrae)
         _serve_commands(bus, pipeline, lock, lambda: _drain(pipeline, flange))

@@ -36,21 +36,42 @@ def test_figures_from_stamps_counters_and_gaps() -> None:
     assert out["per_minute"][0]["poses"] == 100
 
 
+CHILD = """
+import sys, time
+sys.stdin.readline()                      # go: the sampler has its first sample
+blob = bytearray(40 * 2**20)
+for i in range(0, len(blob), 4096):
+    blob[i] = 1                           # 40 MB, touched
+cpu0, deadline = time.process_time(), time.monotonic() + 10.0
+while time.process_time() - cpu0 < 0.1 and time.monotonic() < deadline:
+    pass                                  # 0.1 s of CPU, however long a loaded machine takes to give it
+print("done", flush=True)
+sys.stdin.readline()
+"""
+
+
 def test_proc_samples_of_a_live_process_and_its_figures() -> None:
+    """A fresh child process (in this one, pytest's earlier tests leave freed memory that a new
+    allocation reuses without growing the RSS) allocates 40 MB and burns CPU while it is sampled."""
+    import subprocess
+    import sys
+
     assert proc_rss_bytes(os.getpid()) > 10 * 2**20 and proc_cpu_ns(os.getpid()) > 0
     assert proc_rss_bytes(2**22 + 12345) is None  # no such process
-    sampler = RssSampler()
-    sampler.start({"self": os.getpid()}, period_s=0.05)
-    while not sampler.samples.get("self"):
-        time.sleep(0.01)
-    blob = bytearray(40 * 2**20)  # 40 MB, touched
-    for i in range(0, len(blob), 4096):
-        blob[i] = 1
-    cpu0, deadline = time.process_time(), time.monotonic() + 10.0
-    while time.process_time() - cpu0 < 0.1 and time.monotonic() < deadline:
-        pass  # burn 0.1 s of CPU (however long a loaded machine takes to give it)
-    time.sleep(0.1)  # a sample after it
-    sampler.stop()
-    fig = sampler.figures(None)["self"]
-    assert fig["growth_mb"] >= 30 and fig["slope_mb_per_min"] > 0 and fig["cpu_percent"] > 0
-    del blob
+    child = subprocess.Popen([sys.executable, "-c", CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             text=True)
+    try:
+        sampler = RssSampler()
+        sampler.start({"child": child.pid}, period_s=0.05)
+        deadline = time.monotonic() + 30.0
+        while not sampler.samples.get("child") and time.monotonic() < deadline:
+            time.sleep(0.01)
+        child.stdin.write("go\n")
+        child.stdin.flush()
+        assert child.stdout.readline().strip() == "done"
+        time.sleep(0.2)  # samples after it
+        sampler.stop()
+    finally:
+        child.communicate("end\n", timeout=30)
+    fig = sampler.figures(None)["child"]
+    assert fig["growth_mb"] >= 30 and fig["slope_mb_per_min"] > 0 and fig["cpu_percent"] > 0, fig
