@@ -167,7 +167,12 @@ def neutral_cbct(config: RigConfig, out: Path, spacing_m: float | None = None) -
     from spinemotion.mock_hw.phantom import phantom_from_config
 
     cbct_dir, model_dir = out / "cbct", out / "model"
-    key = json.dumps({"anatomy": config.phantom.anatomy, "seed": config.phantom.seed, "spacing_m": spacing_m})
+    from spinemotion.fusion import cbct_model
+    from spinemotion.mock_hw.phantom.cache import source_digest
+
+    # the code that makes the scan and the model is part of the key: a cached model from older code is stale
+    key = json.dumps({"anatomy": config.phantom.anatomy, "seed": config.phantom.seed, "spacing_m": spacing_m,
+                      "code": source_digest(cbct, cbct_model)})
     stamp = out / "cbct_model.key"
     if stamp.exists() and stamp.read_text() == key and (model_dir / "frames.json").exists():
         return model_dir, np.asarray(json.loads((cbct_dir / "cbct.json").read_text())["T_C_O"], dtype=float)
