@@ -173,19 +173,23 @@ def _stamp_to_ns(sec: int, nanosec: int) -> int:
 
 
 class MonitoringDecoder:
-    """Client side: bytes of an FRIMonitoringMessage → a reused MonitoringSample."""
+    """Client side: bytes of an FRIMonitoringMessage → a reused MonitoringSample.
+
+    Each datagram is parsed into a fresh protobuf message, never into a reused one: under the upb
+    backend, Clear() + ParseFromString on the same message keeps every parse's sub-messages in that
+    message's arena until the message dies (about 0.9 kB per datagram here, the robot node's
+    11 MB/min in the soak). A fresh message frees its arena when dropped, and parses no slower.
+    """
 
     def __init__(self, n_joints: int = N_JOINTS) -> None:
         self.n_joints = n_joints
-        self._msg = fri_pb2.FRIMonitoringMessage()
 
     def decode(self, data: bytes, out: MonitoringSample, stamp_ns: int | None = None) -> MonitoringSample:
         """Parses `data` into `out`; raises ProtocolError naming the field that is wrong."""
         if len(data) > MAX_MESSAGE_BYTES:
             raise ProtocolError(f"FRI monitoring message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
-        msg = self._msg
+        msg = fri_pb2.FRIMonitoringMessage()  # fresh per datagram (class docstring)
         try:
-            msg.Clear()
             msg.ParseFromString(data)
         except DecodeError as err:
             raise ProtocolError(f"FRI monitoring message does not parse ({len(data)} bytes): {err}") from err
@@ -275,14 +279,12 @@ class CommandDecoder:
 
     def __init__(self, n_joints: int = N_JOINTS) -> None:
         self.n_joints = n_joints
-        self._msg = fri_pb2.FRICommandMessage()
 
     def decode(self, data: bytes) -> CommandSample:
         if len(data) > MAX_MESSAGE_BYTES:
             raise ProtocolError(f"FRI command message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
-        msg = self._msg
+        msg = fri_pb2.FRICommandMessage()  # fresh per datagram, as MonitoringDecoder says why
         try:
-            msg.Clear()
             msg.ParseFromString(data)
         except DecodeError as err:
             raise ProtocolError(f"FRI command message does not parse ({len(data)} bytes): {err}") from err
