@@ -26,9 +26,9 @@ def config_or_default(path: Path | None) -> RigConfig:
 
 
 def _wait_for_interrupt(duration_s: float | None) -> threading.Event:
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    from spinemotion.node import stop_on_signals
+
+    stop = stop_on_signals()
     stop.wait(duration_s)
     return stop
 

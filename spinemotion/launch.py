@@ -22,6 +22,7 @@ from pathlib import Path
 
 from spinemotion.bus import Bus
 from spinemotion.config import NodeSpec, RigConfig, dump_config
+from spinemotion.node import STACKS_SIGNAL
 from spinemotion.nodes import node_entry
 
 log = logging.getLogger(__name__)
@@ -116,7 +117,10 @@ class Launcher:
             try:
                 node.process.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                log.warning("%s did not stop in %.0f s; killing it", name, GRACE_S)
+                log.warning("%s did not stop in %.0f s; its stacks to its log, then SIGKILL", name, GRACE_S)
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(node.process.pid, STACKS_SIGNAL)
+                time.sleep(0.3)
                 _signal_group(node.process, signal.SIGKILL)
                 node.process.wait()
         self.bus.close()

@@ -16,6 +16,8 @@ from spinemotion.config import RigConfig
 from spinemotion.msgs import NodeHealth
 from spinemotion.nodes import node_entry
 
+STACKS_SIGNAL = signal.SIGUSR1  # a node writes every thread's stack to its stderr on it
+
 log = logging.getLogger(__name__)
 
 HEALTH_PERIOD_S = 1.0
@@ -73,19 +75,53 @@ class NodeRuntime:
         self.close()
 
 
-def run_node(name: str, config: RigConfig) -> None:
-    """Runs one node in this process until SIGINT or SIGTERM."""
-    entry = node_entry(name)
-    stop = threading.Event()
+class StopEvent(threading.Event):
+    """The stop flag of a process that waits for SIGINT/SIGTERM: `wait()` without a timeout still
+    returns to Python twice a second, so the main thread runs the signal handler.
+
+    CPython runs Python signal handlers in the main thread only, between bytecodes. When the kernel
+    hands a process-wide SIGTERM to another thread (Zenoh's runtime has a dozen), the C handler only
+    flags it, and a main thread blocked in a plain `Event.wait()` never wakes: nodes sat out the
+    launcher's grace and were SIGKILLed (exit -9 in the soak test).
+    """
+
+    POLL_S = 0.5
+
+    def wait(self, timeout: float | None = None) -> bool:
+        if timeout is not None:
+            return super().wait(timeout)
+        while not super().wait(self.POLL_S):
+            pass
+        return True
+
+
+def stop_on_signals(on_stop: Callable[[int], None] | None = None) -> StopEvent:
+    """A StopEvent set by SIGINT or SIGTERM (call from the main thread); `on_stop(signum)` runs first."""
+    stop = StopEvent()
 
     def on_signal(signum: int, _frame: object) -> None:
-        log.info("%s: %s, stopping", name, signal.Signals(signum).name)
+        if on_stop is not None:
+            on_stop(signum)
         stop.set()
-        # a node that is not out in 3 s (the launcher kills at 5 s) says where it is stuck
-        faulthandler.dump_traceback_later(3.0, exit=False)
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    return stop
+
+
+def run_node(name: str, config: RigConfig) -> None:
+    """Runs one node in this process until SIGINT or SIGTERM."""
+    entry = node_entry(name)
+
+    def on_signal(signum: int) -> None:
+        log.info("%s: %s, stopping", name, signal.Signals(signum).name)
+        # a node that is not out in 3 s (the launcher kills at 5 s) says where it is stuck
+        faulthandler.dump_traceback_later(3.0, exit=False)
+
+    stop = stop_on_signals(on_signal)
+    # answered in C, so it works even where no Python handler gets to run: the launcher sends it
+    # before its SIGKILL
+    faulthandler.register(STACKS_SIGNAL, all_threads=True)
     log.info("%s: starting (rig %s, pid %d)", name, config.rig, os.getpid())
     entry(config, name, stop)
     faulthandler.cancel_dump_traceback_later()

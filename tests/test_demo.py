@@ -44,7 +44,7 @@ def demo(tmp_path_factory, request):
 def test_short_demo_runs_the_protocol_through_the_node_graph(demo) -> None:
     results = demo.results
     assert results["scan"]["status"] == "done", results["scan"]
-    assert all(code == 0 for code in results["exit_codes"].values()), results["exit_codes"]
+    assert not {n: c for n, c in results["exit_codes"].items() if c != 0}, results["exit_codes"]
     hand_eye = results["calibration"]["hand_eye_residuals"]
     assert hand_eye["pairs"] >= 5 and hand_eye["translation_rms_mm"] < 0.5
     assert results["registration"]["overall"]["median_mm"] > 0
@@ -98,4 +98,4 @@ def test_short_soak_measures_memory_fri_drops_and_latency(demo, tmp_path: Path) 
     assert all(isinstance(v, int) for v in soak["drops"].values()), soak["drops"]
     assert soak["tracking_hz"] > 1 and soak["per_minute"] and soak["per_minute"][0]["latency_p99_ms"] > 0
     assert soak["frame_to_pose_latency_p99_ms"] > 0 and soak["graph_stop_s"] < 10
-    assert all(code == 0 for code in soak["exit_codes"].values()), soak["exit_codes"]
+    assert not {n: c for n, c in soak["exit_codes"].items() if c != 0}, soak["exit_codes"]

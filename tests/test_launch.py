@@ -47,7 +47,7 @@ def test_up_runs_the_graph_restarts_a_killed_node_and_stops_cleanly(rig_config, 
                 pub.put(ScanState(stamp_ns=time.time_ns(), step=f"step{i}"))
             time.sleep(0.5)
         up.send_signal(signal.SIGINT)
-        _, stderr = up.communicate(timeout=30)
+        _, stderr = up.communicate(timeout=20)
     finally:
         if up.poll() is None:
             up.kill()
@@ -66,3 +66,26 @@ def test_up_refuses_an_unknown_node_before_starting_anything(tmp_path):
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert "unknown node 'no_such_node'" in result.stderr
+
+
+STOP_BY_A_THREADS_SIGNAL = """
+import signal, threading, time
+from spinemotion.node import stop_on_signals
+stop = stop_on_signals()
+# the kernel may hand a process-wide SIGTERM to any thread: here, on purpose, to a worker thread,
+# once the main thread is blocked in its wait
+def take_sigterm():
+    time.sleep(0.5)
+    signal.pthread_kill(threading.get_ident(), signal.SIGTERM)
+threading.Thread(target=take_sigterm, daemon=True).start()
+stop.wait()
+print("stopped")
+"""
+
+
+def test_a_sigterm_taken_by_another_thread_still_stops_a_blocked_main_thread():
+    """Python runs signal handlers in the main thread only: a plain Event.wait() there never woke when
+    the SIGTERM went to a Zenoh thread, and the launcher SIGKILLed the node at its grace."""
+    done = subprocess.run([sys.executable, "-c", STOP_BY_A_THREADS_SIGNAL], capture_output=True, text=True,
+                          timeout=20)
+    assert done.returncode == 0 and done.stdout.strip() == "stopped", done.stderr
