@@ -146,3 +146,37 @@ def test_pooled_raft_exports_its_padding_multiple(tmp_path):
         )[-1]
     assert runner.multiple == 16 and flow.shape == (60, 90, 2)
     assert np.allclose(flow, ref[0].numpy().transpose(1, 2, 0)[2:-2, 3:-3], atol=1e-3)
+
+
+def test_shifted_validation_copy_keeps_the_flow_true():
+    """The axial check of validation: frame 2 translated, the label shifted by the same (dx, dy),
+    and a dy off by 1.5 px fits clearly worse (the copy really moves axially)."""
+    import cv2
+
+    from spinemotion.perception.training.train_raft import shifted_copy
+
+    rng = np.random.default_rng(4)
+    tex = cv2.GaussianBlur(rng.standard_normal((96, 96)).astype(np.float32), (0, 0), 1.5)
+    tex = np.clip(128 + 40 * tex / tex.std(), 0, 255).astype(np.uint8)
+    data = {
+        "image0": tex[None].repeat(3, 0),
+        "image1": tex[None].repeat(3, 0),
+        "flow": np.zeros((3, 96, 96, 2), np.float16),
+        "labels0": np.zeros((3, 96, 96), np.uint8),
+    }
+    out = shifted_copy(data, seed=2, max_px=3.0)
+    gx, gy = np.meshgrid(np.arange(96, dtype=np.float32), np.arange(96, dtype=np.float32))
+    inner = (slice(12, -12), slice(12, -12))
+    assert np.abs(out["flow"][..., 1]).max() > 0.5  # some axial motion was drawn
+    for i in range(3):
+        f = out["flow"][i]
+        assert np.allclose(f, f[0, 0])  # one translation per pair
+
+        def fit(dy: float, i: int = i, f: np.ndarray = f) -> float:
+            back = cv2.remap(
+                out["image1"][i].astype(np.float32), gx + f[..., 0], gy + f[..., 1] + dy, cv2.INTER_LINEAR
+            )
+            return float(np.corrcoef(back[inner].ravel(), tex[inner].astype(np.float32).ravel())[0, 1])
+
+        assert fit(0.0) > 0.97 and fit(1.5) < 0.8, i
+    assert np.array_equal(out["image0"], data["image0"]) and not np.any(data["flow"])  # input untouched

@@ -6,7 +6,9 @@ Data: runs/perception-data/flow-{train,val}.npz (bend steps and probe slides, th
 the phantom's tissue model). Augmentation on top: lateral mirror, a random extra translation of the
 second frame (added to the flow exactly), gain changes between the frames and extra decorrelating
 noise. Loss: RAFT's sequence loss (gamma 0.8) on the end-point error, weighted 5x near bone, where the
-tracker reads the flow. The checkpoint with the best validation EPE near bone is exported.
+tracker reads the flow. Validation also runs on a translated copy of the val pairs (axial motion), and
+the checkpoint with the best median-flow error near bone over both is exported; every validated
+checkpoint is kept beside the data. `--init W --max-steps 0` only exports W (e.g. `--export-iters 3`).
 """
 
 from __future__ import annotations
@@ -135,15 +137,39 @@ def feature_match_loss(model: RAFTSmall, a: torch.Tensor, b: torch.Tensor, flow:
     return ((ex - target[:, 0] / cell[0]).abs() + (ey - target[:, 1] / cell[1]).abs()).mean()
 
 
+def shifted_copy(data: dict[str, np.ndarray], seed: int = 1, max_px: float = 3.0) -> dict[str, np.ndarray]:
+    """The validation pairs with frame 2 translated by a seeded random (dx, dy) up to `max_px` each,
+    the flow shifted by the same amount (exact for a translation). Why: the validation pairs move
+    mostly laterally (mean |dy| 0.4 px), so on their own they cannot show whether a model follows
+    axial motion, the failure of the first committed model."""
+    rng = np.random.default_rng(seed)
+    out = {k: v.copy() for k, v in data.items()}
+    out["flow"] = data["flow"].astype(np.float32)
+    for i in range(len(out["image1"])):
+        t = rng.uniform(-max_px, max_px, 2)
+        m = np.float32([[1, 0, t[0]], [0, 1, t[1]]])
+        img = data["image1"][i].astype(np.float32)
+        out["image1"][i] = np.clip(
+            cv2.warpAffine(img, m, img.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT),
+            0,
+            255,
+        ).astype(np.uint8)
+        out["flow"][i] += t.astype(np.float32)
+    return out
+
+
 @torch.no_grad()
 def validate(model: RAFTSmall, data, batch: int = 8) -> dict[str, float]:
+    """EPE over all pixels and near bone, the axial error, and `region_px`: the error of the median
+    flow near bone against the true median, per pair, which is what the L1 tracker integrates."""
     model.eval()
-    all_epe, bone_epe, axial = [], [], []
+    all_epe, bone_epe, axial, region = [], [], [], []
     for i in range(0, len(data["image0"]), batch):
         a = torch.from_numpy(data["image0"][i : i + batch].astype(np.float32)[:, None])
         b = torch.from_numpy(data["image1"][i : i + batch].astype(np.float32)[:, None])
         pred = model(a, b, last_only=True)[-1].numpy().transpose(0, 2, 3, 1)
-        diff = pred - data["flow"][i : i + batch].astype(np.float32)
+        true = data["flow"][i : i + batch].astype(np.float32)
+        diff = pred - true
         epe = np.linalg.norm(diff, axis=-1)
         near = bone_weight(data["labels0"][i : i + batch]) > 1
         all_epe.append(epe.mean(axis=(1, 2)))
@@ -151,11 +177,20 @@ def validate(model: RAFTSmall, data, batch: int = 8) -> dict[str, float]:
             np.array([e[m].mean() if m.any() else np.nan for e, m in zip(epe, near, strict=True)])
         )
         axial.append(np.abs(diff[..., 1]).mean(axis=(1, 2)))
+        region.append(
+            np.array(
+                [
+                    np.linalg.norm(np.median(p[m], axis=0) - np.median(t[m], axis=0)) if m.any() else np.nan
+                    for p, t, m in zip(pred, true, near, strict=True)
+                ]
+            )
+        )
     model.train()
     return {
         "epe": float(np.mean(np.concatenate(all_epe))),
         "epe_bone": float(np.nanmean(np.concatenate(bone_epe))),
         "axial_error": float(np.mean(np.concatenate(axial))),  # watched: the first models had none
+        "region_px": float(np.nanmean(np.concatenate(region))),
     }
 
 
@@ -174,6 +209,7 @@ def main() -> None:
     parser.add_argument("--crop", type=int, default=CROP, help="training crop size (a multiple of 16)")
     parser.add_argument("--feature-loss", type=float, default=1.0, help="weight of feature_match_loss")
     parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--val-every", type=int, default=200, help="steps between validations")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--init", type=Path, default=None, help="start from these weights (.pt or .onnx)")
@@ -181,6 +217,7 @@ def main() -> None:
     setup(args.seed, args.threads)
     train = dict(np.load(args.data / "flow-train.npz"))
     val = dict(np.load(args.data / "flow-val.npz"))
+    val_shifted = shifted_copy(val)
     weights = bone_weight(train["labels0"])
     model = RAFTSmall(iters=args.iters, pool_x=args.pool_x)
     if args.init is not None:
@@ -189,6 +226,8 @@ def main() -> None:
     budget = Budget(args.minutes, args.max_steps)
     rng = np.random.default_rng(args.seed)
     checkpoint = args.data / f"{args.out.name}-best.pt"  # beside the data, not committed
+    checkpoints = args.data / f"{args.out.name}-checkpoints"
+    checkpoints.mkdir(parents=True, exist_ok=True)
     best, best_state, step, history = np.inf, None, 0, []
     while not budget.done(step):
         idx = rng.integers(len(train["image0"]), size=args.batch)
@@ -210,21 +249,34 @@ def main() -> None:
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         step += 1
-        if step % 200 == 0 or budget.done(step):
+        if step % 50 == 0:  # progress between validations: a starved machine may take minutes per 50
+            print(
+                {"step": step, "loss": round(float(loss.detach()), 4), "elapsed_s": round(budget.elapsed_s)},
+                flush=True,
+            )
+        if step % args.val_every == 0 or budget.done(step):
             metrics = validate(model, val)
+            shifted = validate(model, val_shifted)
             history.append(
                 {
                     "step": step,
                     "loss": round(float(loss.detach()), 4),
                     **{k: round(v, 4) for k, v in metrics.items()},
+                    **{f"shifted_{k}": round(v, 4) for k, v in shifted.items()},
                     "elapsed_s": round(budget.elapsed_s, 1),
                 }
             )
             print(history[-1], flush=True)
-            if metrics["epe_bone"] < best:
-                best, best_state = metrics["epe_bone"], {k: v.clone() for k, v in model.state_dict().items()}
+            # chosen by the tracker's view (median near bone), on both sets: the plain pairs alone
+            # would favour a model that ignores axial motion
+            score = 0.5 * (metrics["region_px"] + shifted["region_px"])
+            state = {k: v.clone() for k, v in model.state_dict().items()}
+            torch.save(state, checkpoints / f"step{step:06d}.pt")  # every one: eval may choose another
+            if score < best:
+                best, best_state = score, state
                 torch.save(best_state, checkpoint)  # kept as it improves: a stopped run loses nothing
-    model.load_state_dict(best_state)
+    if best_state is not None:  # None: --max-steps 0, export the --init weights as they are
+        model.load_state_dict(best_state)
     zeros = torch.zeros(1, 1, 256, 256)
     path = export_onnx(
         RAFTExport(model, args.export_iters),
@@ -241,7 +293,7 @@ def main() -> None:
             "parameters": sum(p.numel() for p in model.parameters()),
             "steps": step,
             "wall_s": round(budget.elapsed_s, 1),
-            "best_val_epe_bone": round(float(best), 4),
+            "best_val_region_px": round(float(best), 4),  # mean of plain and shifted val
             "history": history,
             "torch": torch.__version__,
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
