@@ -19,6 +19,7 @@ import numpy as np
 
 from spinemotion.config import NodeSpec, RigConfig, ZenohSettings
 from spinemotion.msgs import CommandReply, NodeHealth, RobotState, ScanState, SimpleRequest, SweepRequest
+from spinemotion.node import NodeThread, wait_for
 
 PLANE_Z = 0.15                   # gelatin top in R (m)
 R_PROBE_DOWN = np.diag([-1.0, 1.0, -1.0])
@@ -32,31 +33,6 @@ def fresh_config() -> RigConfig:
     from spinemotion.bus import free_port
 
     return RigConfig(rig=f"f{uuid.uuid4().hex[:8]}", zenoh=ZenohSettings(hub=f"tcp/127.0.0.1:{free_port()}"))
-
-
-def wait_for(predicate, timeout_s: float, period_s: float = 0.02) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(period_s)
-    return bool(predicate())
-
-
-class NodeThread:
-    """A node's entry point in a thread of this process, stopped and joined on close."""
-
-    def __init__(self, entry, config: RigConfig, name: str) -> None:
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=entry, args=(config, name, self.stop), name=name, daemon=True)
-
-    def __enter__(self) -> NodeThread:
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop.set()
-        self.thread.join(timeout=10.0)
 
 
 class RobotRig:

@@ -126,3 +126,37 @@ def run_node(name: str, config: RigConfig) -> None:
     entry(config, name, stop)
     faulthandler.cancel_dump_traceback_later()
     log.info("%s: stopped", name)
+
+
+def wait_for(predicate: Callable[[], object], timeout_s: float, period_s: float = 0.02) -> bool:
+    """Polls `predicate` until it is true or `timeout_s` has passed; its last value, as a bool."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period_s)
+    return bool(predicate())
+
+
+class NodeThread:
+    """A node's entry point in a thread of this process (tests, fault rigs), stopped and joined on exit.
+
+    A node that is still running 10 s after its stop is an error (unless one is already on its way)."""
+
+    JOIN_S = 10.0
+
+    def __init__(self, entry: Callable[[RigConfig, str, threading.Event], None], config: RigConfig,
+                 name: str) -> None:
+        self.name = name
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=entry, args=(config, name, self.stop), name=name, daemon=True)
+
+    def __enter__(self) -> NodeThread:
+        self.thread.start()
+        return self
+
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join(timeout=self.JOIN_S)
+        if self.thread.is_alive() and exc_type is None:
+            raise RuntimeError(f"node {self.name} did not stop within {self.JOIN_S:.0f} s")

@@ -9,7 +9,6 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +30,7 @@ from spinemotion.mock_hw.kuka.process import EmulatorOptions, EmulatorProcess
 from spinemotion.mock_hw.phantom import phantom_from_config
 from spinemotion.mock_hw.phantom_node import run as run_phantom
 from spinemotion.msgs import CommandReply, RobotState, ScanState, SimpleRequest
+from spinemotion.node import NodeThread
 
 R_P_C = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # CBCT axes in the phantom frame
 # The arm starts 4 cm above the phantom's top instead of the home pose (the approach is then short).
@@ -66,18 +66,6 @@ def lab(tmp_path_factory) -> dict[str, Path]:
     return paths
 
 
-@contextmanager
-def node(entry, config: RigConfig, name: str) -> Iterator[None]:
-    stop = threading.Event()
-    thread = threading.Thread(target=entry, args=(config, name, stop), daemon=True)
-    thread.start()
-    try:
-        yield
-    finally:
-        stop.set()
-        thread.join(timeout=10)
-
-
 @pytest.fixture
 def rig(rig_config: RigConfig, lab: dict[str, Path], tmp_path: Path) -> Iterator[dict]:
     """The KUKA emulator process (gelatin at the phantom's surface), the robot and phantom nodes."""
@@ -98,7 +86,8 @@ def rig(rig_config: RigConfig, lab: dict[str, Path], tmp_path: Path) -> Iterator
         with realtime_thread(40), Bus.from_config(rig_config, "test") as bus:
             bus.subscriber("scan/state", ScanState, states.append)
             bus.subscriber("robot/state", RobotState, lambda m: robot.__setitem__(slice(None), [m]))
-            with node(run_phantom, rig_config, "mock_phantom"), node(run_robot, rig_config, "robot"):
+            with (NodeThread(run_phantom, rig_config, "mock_phantom"),
+                  NodeThread(run_robot, rig_config, "robot")):
                 deadline = time.monotonic() + 30
                 while not (robot and robot[0].session_state == 4) and time.monotonic() < deadline:
                     time.sleep(0.05)

@@ -3,9 +3,7 @@
 
 from __future__ import annotations
 
-import threading
 import time
-from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -15,32 +13,13 @@ from spinemotion.config import FtConfig, NodeSpec
 from spinemotion.drivers.ft.node import run as run_ft
 from spinemotion.mock_hw.ft.node import run as run_mock_ft
 from spinemotion.msgs import CommandReply, Pose, Quaternion, SimpleRequest, SimProbeState, Vector3, Wrench
-
-
-@contextmanager
-def node(entry, config, name):
-    stop = threading.Event()
-    thread = threading.Thread(target=entry, args=(config, name, stop), daemon=True)
-    thread.start()
-    try:
-        yield
-    finally:
-        stop.set()
-        thread.join(timeout=10)
-        assert not thread.is_alive(), f"{name} did not stop"
+from spinemotion.node import NodeThread, wait_for
 
 
 def pressing(force_N: float) -> SimProbeState:
     # flange z pointing down (a half turn about x); the gelatin pushes the probe up (+z_R)
     return SimProbeState(stamp_ns=time.time_ns(), in_contact=True, contact_force=Vector3(z=force_N),
                          T_R_F=Pose(position=Vector3(x=0.6, z=0.3), orientation=Quaternion(x=1.0)))
-
-
-def wait_for(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not predicate():
-        time.sleep(0.02)
-    return predicate()
 
 
 def test_contact_force_reaches_ft_wrench_and_tare(rig_config):
@@ -51,7 +30,7 @@ def test_contact_force_reaches_ft_wrench_and_tare(rig_config):
     with Bus.from_config(rig_config, "test") as bus:
         bus.subscriber("ft/wrench", Wrench, wrenches.append, maxlen=10000)
         sim = bus.publisher("probe", SimProbeState, node="sim")
-        with node(run_mock_ft, rig_config, "mock_ft"), node(run_ft, rig_config, "ft"):
+        with NodeThread(run_mock_ft, rig_config, "mock_ft"), NodeThread(run_ft, rig_config, "ft"):
             assert wait_for(lambda: len(wrenches) > 50, 15.0), "no ft/wrench within 15 s"
             for _ in range(10):
                 sim.put(pressing(5.0))

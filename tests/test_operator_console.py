@@ -17,13 +17,7 @@ from spinemotion.config import dump_config
 from spinemotion.control.operator_console import run_console
 from spinemotion.control.protocol import RunControl, _serve_control
 from spinemotion.msgs import ScanState
-
-
-def wait_for(predicate, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not predicate() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    return predicate()
+from spinemotion.node import wait_for
 
 
 def test_console_keys_confirm_pause_resume_abort_and_prompts_are_shown(rig_config, tmp_path) -> None:
@@ -46,11 +40,11 @@ def test_console_keys_confirm_pause_resume_abort_and_prompts_are_shown(rig_confi
 
 
 def operate(control: RunControl, state, said: list[str], write_fd: int, rig_config, tmp_path) -> None:
-    assert wait_for(lambda: any("operator console" in s for s in said))
+    assert wait_for(lambda: any("operator console" in s for s in said), 10.0)
     time.sleep(0.5)  # the console's subscription reaches the scan session
     state.put(ScanState(stamp_ns=time.time_ns(), step="bend_flexion", status="waiting_operator",
                         message="bend the phantom to its maximal flexion bend, then confirm"))
-    assert wait_for(lambda: any("maximal flexion" in s for s in said)), said
+    assert wait_for(lambda: any("maximal flexion" in s for s in said), 10.0), said
 
     def key(text: str) -> None:
         os.write(write_fd, text.encode() + b"\n")
@@ -58,14 +52,14 @@ def operate(control: RunControl, state, said: list[str], write_fd: int, rig_conf
     key("")
     assert control.wait_confirm(timeout_s=10.0)
     key("p")
-    assert wait_for(lambda: control.paused)
+    assert wait_for(lambda: control.paused, 10.0)
     key("r")
-    assert wait_for(lambda: not control.paused)
+    assert wait_for(lambda: not control.paused, 10.0)
     key("x")
-    assert wait_for(lambda: any("unknown key 'x'" in s for s in said))
+    assert wait_for(lambda: any("unknown key 'x'" in s for s in said), 10.0)
     assert control.abort_reason is None
     key("a")
-    assert wait_for(lambda: control.abort_reason == "operator console")
+    assert wait_for(lambda: control.abort_reason == "operator console", 10.0)
 
     config_file = tmp_path / "rig.yaml"
     config_file.write_text(dump_config(rig_config))

@@ -23,16 +23,10 @@ from spinemotion.bus import Bus
 from spinemotion.config import NodeSpec, RigConfig, dump_config
 from spinemotion.errors import SpinemotionError
 from spinemotion.msgs import NodeHealth, UsFrame
+from spinemotion.node import wait_for
 from spinemotion.recording import Recorder, recover, run_node
 
 FRAME_SIDE = 128  # random pixels: incompressible, 16 kB a frame (+ its Foxglove view)
-
-
-def wait_for(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not predicate():
-        time.sleep(0.05)
-    return bool(predicate())
 
 
 @contextmanager

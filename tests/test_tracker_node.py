@@ -3,9 +3,7 @@ reaches `tracker/tools` through the emulator's pty, the NDI wire protocol and th
 
 from __future__ import annotations
 
-import threading
 import time
-from contextlib import contextmanager
 
 import numpy as np
 
@@ -16,19 +14,7 @@ from spinemotion.geometry import from_quat, from_rotvec, to_quat
 from spinemotion.mock_hw.device_world import RigTruth
 from spinemotion.mock_hw.tracker.node import run as run_mock_tracker
 from spinemotion.msgs import Pose, Quaternion, SimProbeState, ToolStatus, TrackerTools, Vector3
-
-
-@contextmanager
-def node(entry, config, name):
-    stop = threading.Event()
-    thread = threading.Thread(target=entry, args=(config, name, stop), daemon=True)
-    thread.start()
-    try:
-        yield
-    finally:
-        stop.set()
-        thread.join(timeout=10)
-        assert not thread.is_alive(), f"{name} did not stop"
+from spinemotion.node import NodeThread
 
 
 def probe_state(T_R_F: np.ndarray) -> SimProbeState:
@@ -51,7 +37,8 @@ def test_flange_pose_reaches_tracker_tools(rig_config, tmp_path):
     with Bus.from_config(rig_config, "test") as bus:
         bus.subscriber("tracker/tools", TrackerTools, received.append)
         sim = bus.publisher("probe", SimProbeState, node="sim")
-        with node(run_mock_tracker, rig_config, "mock_tracker"), node(run_tracker, rig_config, "tracker"):
+        with (NodeThread(run_mock_tracker, rig_config, "mock_tracker"),
+              NodeThread(run_tracker, rig_config, "tracker")):
             deadline = time.monotonic() + 20.0
             while time.monotonic() < deadline and not (received and received[-1].tools[1].status == 0):
                 time.sleep(0.05)  # the reference marker shows once the emulator has placed the phantom

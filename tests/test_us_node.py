@@ -3,9 +3,7 @@
 
 from __future__ import annotations
 
-import threading
 import time
-from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -16,26 +14,7 @@ from spinemotion.drivers.us.node import run as run_us
 from spinemotion.mock_hw.us.emulator import decode_stamp_strip
 from spinemotion.mock_hw.us.node import run as run_mock_us
 from spinemotion.msgs import Pose, Quaternion, SimProbeState, UsFrame, Vector3
-
-
-@contextmanager
-def node(entry, config, name):
-    stop = threading.Event()
-    thread = threading.Thread(target=entry, args=(config, name, stop), daemon=True)
-    thread.start()
-    try:
-        yield
-    finally:
-        stop.set()
-        thread.join(timeout=10)
-        assert not thread.is_alive(), f"{name} did not stop"
-
-
-def wait_for(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not predicate():
-        time.sleep(0.02)
-    return predicate()
+from spinemotion.node import NodeThread, wait_for
 
 
 @pytest.mark.parametrize("scheme", ["http", "igtl"])
@@ -49,7 +28,7 @@ def test_frames_reach_us_frame(rig_config, scheme):
     with Bus.from_config(rig_config, "test") as bus:
         bus.subscriber("us/frame", UsFrame, lambda m: frames.append((time.time_ns(), m)))
         sim = bus.publisher("probe", SimProbeState, node="sim")
-        with node(run_mock_us, rig_config, "mock_us"), node(run_us, rig_config, "us"):
+        with NodeThread(run_mock_us, rig_config, "mock_us"), NodeThread(run_us, rig_config, "us"):
             assert wait_for(lambda: len(frames) > 3, 20.0), "no us/frame within 20 s"
             dark = frames[-1][1]
             sim.put(SimProbeState(stamp_ns=time.time_ns(), in_contact=True, contact_force=Vector3(z=5.0),
