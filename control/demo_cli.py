@@ -137,12 +137,18 @@ def register(groups) -> None:
                  "perception_skipped": live["counters"]["perception"]["skipped_frames"],
                  "fusion_skipped_motions": live["counters"]["fusion"]["skipped_motions"],
                  "frames_not_tracked": live["frames_not_tracked"]}
+        # where frames go: rendered by the emulated US machine, sent on its stream, delivered by the grabber
+        frames = {"source_rendered": live["counters"]["mock_us"]["rendered"],
+                  "source_sent": live["counters"]["mock_us"]["sent"],
+                  "grabber_delivered": live["counters"]["us"]["us_frames"],
+                  "window_s": live["window_s"]}
         result = {
             "minutes": minutes, "source": str(source),
             "memory": live["rss"], "memory_warmup_s": live["rss_warmup_s"],
             "max_growth_mb": max(growth.values()) if growth else None,
+            "max_anon_growth_mb": max((r["anon_growth_mb"] for r in live["rss"].values()), default=None),
             "fri_late_fraction": live["fri_late_fraction"], "fri_lost_fraction": live["fri_lost_fraction"],
-            "fri": live["counters"]["robot"], "drops": drops,
+            "fri": live["counters"]["robot"], "drops": drops, "frames": frames,
             "tracking_hz": live["tracking_hz"], "us_frame_hz": live["us_frame_hz"],
             "frame_to_pose_latency_p99_ms": live["frame_to_pose_latency_p99_ms"],
             "per_minute": live["per_minute"], "accuracy": live.get("accuracy"), "scan": live["scan"],

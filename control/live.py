@@ -36,6 +36,9 @@ from spinemotion.errors import ConfigError, SpinemotionError
 
 NODE_HEALTH_KEYS = {  # node -> health counters the figures read
     "us": ("us_frames", "us_dropped"),
+    # the emulator's own count: frames it rendered (30 Hz when it keeps up) against those the grabber got
+    # tells a source that could not render from frames lost between the source and the grabber
+    "mock_us": ("rendered", "sent"),
     "perception": ("received_frames", "skipped_frames", "frames", "track_steps", "track_invalid"),
     "fusion": ("motions", "skipped_motions", "bad_messages"),
     "robot": ("replies", "late_replies", "lost_packets", "timeouts", "cycles"),
@@ -353,10 +356,16 @@ def per_minute(poses: np.ndarray, frames: np.ndarray) -> list[dict]:
 
 
 class RssSampler:
-    """Resident memory and CPU time of every node process from /proc at a fixed period (own thread)."""
+    """Resident memory and CPU time of every node process from /proc at a fixed period (own thread).
+
+    VmRSS and RssAnon both: VmRSS also counts mapped file pages (libraries, models), which reclaim may
+    drop and faults bring back (the shared test VM runs DAMON pageout), so it moves without the heap
+    changing; RssAnon is the heap (malloc, Python, numpy, upb arenas), where a leak shows.
+    """
 
     def __init__(self) -> None:
-        self.samples: dict[str, list[tuple[int, int, int]]] = {}  # node -> (time ns, rss bytes, cpu ns)
+        # node -> (time ns, rss bytes, cpu ns, anonymous rss bytes)
+        self.samples: dict[str, list[tuple[int, int, int, int]]] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -365,10 +374,10 @@ class RssSampler:
             while True:
                 now = time.time_ns()
                 for name, pid in pids.items():
-                    rss, cpu = proc_rss_bytes(pid), proc_cpu_ns(pid)
+                    rss, cpu, anon = proc_rss_bytes(pid), proc_cpu_ns(pid), proc_rss_bytes(pid, "RssAnon")
                     rows = self.samples.setdefault(name, [])
-                    if rss is not None and cpu is not None and len(rows) < 100_000:
-                        rows.append((now, rss, cpu))
+                    if rss is not None and cpu is not None and anon is not None and len(rows) < 100_000:
+                        rows.append((now, rss, cpu, anon))
                 if self._stop.wait(period_s):
                     return
 
@@ -383,7 +392,8 @@ class RssSampler:
     def figures(self, window: tuple[int, int] | None, warmup_s: float = 0.0) -> dict[str, dict]:
         """Per node: RSS at the start and end of the window (after `warmup_s` in it: the first frames
         allocate the flow, the observer table, buffers filling to their bound), growth, the fitted
-        slope per minute, and the CPU the node used over the window (percent of one core)."""
+        slope per minute, the same for RssAnon (`anon_*`), and the CPU the node used over the window
+        (percent of one core)."""
         out = {}
         for name, samples in self.samples.items():
             a = np.array(samples, dtype=np.int64)
@@ -394,12 +404,19 @@ class RssSampler:
             if len(a) < 2:
                 continue
             minutes = (a[:, 0] - a[0, 0]) / 60e9
-            slope = float(np.polyfit(minutes, a[:, 1] / 2**20, 1)[0]) if minutes[-1] > 0 else 0.0
             out[name] = {"start_mb": round(a[0, 1] / 2**20, 1), "end_mb": round(a[-1, 1] / 2**20, 1),
                          "growth_mb": round((a[-1, 1] - a[0, 1]) / 2**20, 1),
-                         "slope_mb_per_min": round(slope, 3), "samples": len(a),
+                         "slope_mb_per_min": round(_slope_mb_per_min(minutes, a[:, 1]), 3),
+                         "anon_growth_mb": round((a[-1, 3] - a[0, 3]) / 2**20, 1),
+                         "anon_slope_mb_per_min": round(_slope_mb_per_min(minutes, a[:, 3]), 3),
+                         "samples": len(a),
                          "cpu_percent": round(100.0 * (a[-1, 2] - a[0, 2]) / max(1, a[-1, 0] - a[0, 0]), 1)}
         return out
+
+
+def _slope_mb_per_min(minutes: np.ndarray, nbytes: np.ndarray) -> float:
+    """Least-squares growth rate of a memory series (0 for a series without time span)."""
+    return float(np.polyfit(minutes, nbytes / 2**20, 1)[0]) if minutes[-1] > 0 else 0.0
 
 
 def proc_cpu_ns(pid: int) -> int | None:
@@ -412,12 +429,12 @@ def proc_cpu_ns(pid: int) -> int | None:
         return None
 
 
-def proc_rss_bytes(pid: int) -> int | None:
-    """VmRSS of a process from /proc/<pid>/status; None once it has gone."""
+def proc_rss_bytes(pid: int, field: str = "VmRSS") -> int | None:
+    """VmRSS (or another kB field: RssAnon) of a process from /proc/<pid>/status; None once it has gone."""
     try:
         with open(f"/proc/{pid}/status") as status:
             for line in status:
-                if line.startswith("VmRSS:"):
+                if line.startswith(field + ":"):
                     return int(line.split()[1]) * 1024
     except (OSError, ValueError):
         return None

@@ -75,3 +75,4 @@ def test_proc_samples_of_a_live_process_and_its_figures() -> None:
         child.communicate("end\n", timeout=30)
     fig = sampler.figures(None)["child"]
     assert fig["growth_mb"] >= 30 and fig["slope_mb_per_min"] > 0 and fig["cpu_percent"] > 0, fig
+    assert fig["anon_growth_mb"] >= 30 and fig["anon_slope_mb_per_min"] > 0, fig  # a heap allocation
