@@ -378,6 +378,7 @@ class Bus:
         Raises DeviceTimeoutError when no node answers in time and BusError for an error reply.
         """
         key = self.keys.command_key(node, verb)
+        sent = time.monotonic()
         replies = self.session.get(  # no consolidation: hand over the first reply as it arrives
             key, payload=request.SerializeToString(), encoding=encoding_for(type(request)), timeout=timeout_s,
             consolidation=zenoh.ConsolidationMode.NONE,
@@ -394,6 +395,9 @@ class Bus:
             except DecodeError as err:
                 raise BusError(f"{key}: reply is not a valid {reply_type.DESCRIPTOR.full_name}") from err
             return msg
+        waited = time.monotonic() - sent
+        if waited < 0.5 * timeout_s:  # Zenoh ended the query at once: nothing serves the key
+            raise DeviceTimeoutError(f"{key}: no node serves it (is the {node} node running?)")
         raise DeviceTimeoutError(f"{key}: no reply within {timeout_s} s (is the {node} node running?)")
 
     # -- liveliness ------------------------------------------------------------------------------
