@@ -353,7 +353,9 @@ class SweepLog:
               "ik_error_m", "q1", "q2", "q3", "q4", "q5", "q6", "q7")  # q: measured joints
 
     def __init__(self, capacity: int) -> None:
-        self.data = np.zeros((capacity, len(self.FIELDS)))
+        # written now, not np.zeros: calloc'd pages would be faulted in by the loop as rows fill (one
+        # page per 32 cycles, the 8 MB of 65 536 rows showing as 1.5 MB/min RSS growth at 200 Hz)
+        self.data = np.full((capacity, len(self.FIELDS)), np.nan)
         self.n = 0
         self.t0 = time.monotonic()
 

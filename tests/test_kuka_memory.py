@@ -51,3 +51,32 @@ def test_fri_decoders_do_not_grow_per_datagram() -> None:
     # room for the allocator's page granularity, never for a per-datagram cost of 70 bytes or more
     assert grown["monitoring"] < 2 * 2**20, grown
     assert grown["command"] < 2 * 2**20, grown
+
+
+SWEEP_LOG_CHILD = r"""
+import json, os
+import numpy as np
+from spinemotion.control.sweep import Phase, SweepLog
+from spinemotion.drivers.kuka.client import FriClientStats
+
+def anon():
+    with open("/proc/self/status") as status:
+        return next(int(line.split()[1]) * 1024 for line in status if line.startswith("RssAnon:"))
+
+log, stats = SweepLog(1 << 16), FriClientStats()
+before, p, q = anon(), np.zeros(3), np.zeros(7)
+for i in range(1 << 16):
+    log.append(Phase.HOLD, 5.0, 5.0, 0.001, p, 0.0, q)
+    stats.processing_ns[i] = 1000
+print(json.dumps({"growth": anon() - before, "rows": log.n}))
+"""
+
+
+def test_loop_buffers_are_resident_before_the_loop_fills_them() -> None:
+    """The sweep log (8 MB) and the reply-time ring are faulted in when made, not cycle by cycle in the
+    loop (which a soak read as 1.5 MB/min of growth at the mock rig's 200 Hz)."""
+    out = subprocess.run([sys.executable, "-c", SWEEP_LOG_CHILD], capture_output=True, text=True, timeout=120,
+                         check=True)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["rows"] == 1 << 16
+    assert result["growth"] < 2**20, result  # 8.5 MB when the pages are first touched by the loop

@@ -63,7 +63,8 @@ class FriClientStats:
     trips: int = 0             # SafetyTrip raised by a controller (or a controller failing)
     callback_errors: int = 0   # estimators or observers that raised (logged, the loop goes on)
     max_processing_ns: int = 0
-    processing_ns: np.ndarray = field(default_factory=lambda: np.zeros(STATS_RING, dtype=np.int64))
+    # filled now (np.zeros' pages would be faulted in by the loop, a page every 512 replies)
+    processing_ns: np.ndarray = field(default_factory=lambda: np.full(STATS_RING, 0, dtype=np.int64))
 
     def counters(self) -> dict[str, int]:
         return {k: int(v) for k, v in self.__dict__.items() if not isinstance(v, np.ndarray)}
