@@ -11,6 +11,7 @@ import threading
 import time
 from collections.abc import Callable
 
+from spinemotion import memtrace
 from spinemotion.bus import Bus
 from spinemotion.config import RigConfig
 from spinemotion.msgs import NodeHealth
@@ -123,6 +124,7 @@ def run_node(name: str, config: RigConfig) -> None:
     # before its SIGKILL
     faulthandler.register(STACKS_SIGNAL, all_threads=True)
     log.info("%s: starting (rig %s, pid %d)", name, config.rig, os.getpid())
+    memtrace.start(name, stop)  # only where SPINEMOTION_TRACEMALLOC names this node
     entry(config, name, stop)
     faulthandler.cancel_dump_traceback_later()
     log.info("%s: stopped", name)

@@ -1,0 +1,74 @@
+"""Opt-in memory diagnostics for a node: `SPINEMOTION_TRACEMALLOC=robot,fusion` (or `all`).
+
+A named node starts tracemalloc and logs, every `SPINEMOTION_TRACEMALLOC_PERIOD_S` (default 30 s),
+its RssAnon, the Python-traced total and the top allocation sites grown since the first report. The
+two totals tell a Python-heap leak (traced grows with RssAnon) from a native one (RssAnon grows,
+traced does not: C extensions' own malloc, e.g. protobuf upb arenas or Zenoh). Off by default:
+tracing every allocation slows a node several-fold, so its timings mean nothing while it is on.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import tracemalloc
+
+log = logging.getLogger(__name__)
+
+ENV = "SPINEMOTION_TRACEMALLOC"
+ENV_PERIOD = "SPINEMOTION_TRACEMALLOC_PERIOD_S"
+TOP = 8
+
+
+def wanted(name: str, env: dict[str, str] | os._Environ[str] = os.environ) -> bool:
+    """Whether the environment asks for tracing of node `name`."""
+    names = {n.strip() for n in env.get(ENV, "").split(",") if n.strip()}
+    return "all" in names or name in names
+
+
+def anon_bytes() -> int:
+    """RssAnon of this process (0 where /proc has no such line)."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("RssAnon:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+def report(base: tracemalloc.Snapshot, anon0: int, traced0: int) -> str:
+    """One report: totals since the base, then the sites grown most (file:line, size, count)."""
+    snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(False, tracemalloc.__file__)])
+    traced = tracemalloc.get_traced_memory()[0]
+    own = tracemalloc.get_tracemalloc_memory()  # tracemalloc's tables: native, in RssAnon, not traced
+    lines = [f"RssAnon {(anon_bytes() - anon0) / 2**20:+.2f} MB, traced {(traced - traced0) / 2**20:+.2f} MB "
+             f"since the first report (tracemalloc itself {own / 2**20:.1f} MB)"]
+    for stat in snap.compare_to(base, "lineno")[:TOP]:
+        frame = stat.traceback[0]
+        where = f"{frame.filename}:{frame.lineno}"
+        lines.append(f"  {stat.size_diff / 1024:+9.1f} kB {stat.count_diff:+7d}  {where}")
+    return "\n".join(lines)
+
+
+def start(name: str, stop: threading.Event) -> threading.Thread | None:
+    """Starts tracing and the reporting thread when the environment names this node."""
+    if not wanted(name):
+        return None
+    period_s = float(os.environ.get(ENV_PERIOD, "30"))
+    tracemalloc.start(1)
+
+    def loop() -> None:
+        if stop.wait(period_s):
+            return
+        base, anon0, traced0 = tracemalloc.take_snapshot(), anon_bytes(), tracemalloc.get_traced_memory()[0]
+        while not stop.wait(period_s):
+            log.info("%s memory:\n%s", name, report(base, anon0, traced0))
+
+    thread = threading.Thread(target=loop, name="memtrace", daemon=True)
+    thread.start()
+    log.warning("%s: tracemalloc on (%s), a report every %.0f s; timings are not representative",
+                name, ENV, period_s)
+    return thread
