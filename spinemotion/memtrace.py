@@ -3,7 +3,9 @@
 A named node starts tracemalloc and logs, every `SPINEMOTION_TRACEMALLOC_PERIOD_S` (default 30 s),
 its RssAnon, the Python-traced total and the top allocation sites grown since the first report. The
 two totals tell a Python-heap leak (traced grows with RssAnon) from a native one (RssAnon grows,
-traced does not: C extensions' own malloc, e.g. protobuf upb arenas or Zenoh). Off by default:
+traced does not: C extensions' own malloc, e.g. protobuf upb arenas or Zenoh; pages of a numpy
+array made earlier and first written now). The base snapshot the reports compare with stays in
+memory (untraced, tens of MB), once, before the first RssAnon reading. Off by default:
 tracing every allocation slows a node several-fold, so its timings mean nothing while it is on.
 """
 
@@ -40,12 +42,16 @@ def anon_bytes() -> int:
 
 
 def report(base: tracemalloc.Snapshot, anon0: int, traced0: int) -> str:
-    """One report: totals since the base, then the sites grown most (file:line, size, count)."""
-    snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(False, tracemalloc.__file__)])
-    traced = tracemalloc.get_traced_memory()[0]
+    """One report: totals since the base, then the sites grown most (file:line, size, count).
+
+    The totals are read before the new snapshot is taken: a snapshot is built untraced and is as big
+    as every live allocation's trace (tens of MB in a node), which RssAnon would otherwise count.
+    """
+    anon, traced = anon_bytes(), tracemalloc.get_traced_memory()[0]
     own = tracemalloc.get_tracemalloc_memory()  # tracemalloc's tables: native, in RssAnon, not traced
-    lines = [f"RssAnon {(anon_bytes() - anon0) / 2**20:+.2f} MB, traced {(traced - traced0) / 2**20:+.2f} MB "
+    lines = [f"RssAnon {(anon - anon0) / 2**20:+.2f} MB, traced {(traced - traced0) / 2**20:+.2f} MB "
              f"since the first report (tracemalloc itself {own / 2**20:.1f} MB)"]
+    snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(False, tracemalloc.__file__)])
     for stat in snap.compare_to(base, "lineno")[:TOP]:
         frame = stat.traceback[0]
         where = f"{frame.filename}:{frame.lineno}"
