@@ -68,6 +68,8 @@ class ImpedanceArm:
         self.limit_hits = 0
         self._K = np.full(n, self.params.position_stiffness)
         self._D = np.zeros(n)
+        self._kin_q: np.ndarray | None = None   # q of the cached probe kinematics (identity)
+        self._kin: tuple[np.ndarray, np.ndarray] = (np.eye(4), np.zeros((6, n)))
         self._update_gains()
 
     def set_control_mode(self, mode: int) -> None:
@@ -97,43 +99,63 @@ class ImpedanceArm:
         self.tau_ext[:] = Jv.T @ force
         return self.tau_ext
 
+    def _probe_kinematics(self) -> tuple[np.ndarray, np.ndarray]:
+        """(T_R_probe, J) at the present q, kept until q changes.
+
+        A step ends with the probe's kinematics at its new q and the next step starts from that q;
+        `q` is only ever replaced by a new array (never written in place), so identity tells.
+        """
+        if self._kin_q is not self.q:
+            self._kin = self.model.fk_and_jacobian(self.q, PROBE)
+            self._kin_q = self.q
+        return self._kin
+
     def step(self, q_cmd: np.ndarray, dt: float) -> None:
         """Advances by dt, with the command ramped linearly from the previous one.
 
         The probe's kinematics are evaluated once per step and linearised inside it (p = p0 + Jv dq),
-        which is exact to second order over a millisecond and keeps the emulator cheap.
+        which is exact to second order over a millisecond and keeps the emulator cheap. At 1 kHz this
+        is a tenth of a core in numpy calls on 7-vectors, so the loop avoids the slow wrappers
+        (np.clip, ndarray.any on two arrays) and reuses the kinematics of the previous step's end.
         """
         p = self.params
-        if self.control_mode == ControlMode.CART_IMP:
-            self._update_gains()
-        h = dt / p.substeps
-        q_prev = self.q_cmd
-        M, K, D = p.inertia, self._K, self._D
-        v_max, lo, hi = self.model.v_max, self.model.q_min, self.model.q_max
+        cart = self.control_mode == ControlMode.CART_IMP
         contact = self.contact is not None
+        if contact or cart:
+            T, J = self._probe_kinematics()
+        if cart:
+            self._update_gains(J)
+        n_sub = p.substeps
+        h = dt / n_sub
+        q_prev = self.q_cmd
+        dq_cmd = q_cmd - q_prev
+        M, K, D, tau_add = p.inertia, self._K, self._D, self.tau_add
+        v_max, lo, hi = self.model.v_max, self.model.q_min, self.model.q_max
+        v_min = -v_max
         if contact:
-            T, J = self.model.fk_and_jacobian(self.q, PROBE)
-            p0, Jv, q0 = T[:3, 3].copy(), J[:3].copy(), self.q.copy()
+            p0, Jv, q0 = T[:3, 3], J[:3], self.q
         else:
             self.tau_ext[:] = 0.0
-        for i in range(1, p.substeps + 1):
-            target = q_prev + (q_cmd - q_prev) * (i / p.substeps)
+        q, qd = self.q, self.qd
+        for i in range(1, n_sub + 1):
+            target = q_prev + dq_cmd * (i / n_sub)
             if contact:
-                self._contact_torque(p0 + Jv @ (self.q - q0), Jv @ self.qd, Jv)
-            qdd = (K * (target - self.q) - D * self.qd + self.tau_ext + self.tau_add) / M
-            qd = self.qd + qdd * h
-            np.clip(qd, -v_max, v_max, out=qd)
-            q = self.q + qd * h
-            if (q < lo).any() or (q > hi).any():
+                self._contact_torque(p0 + Jv @ (q - q0), Jv @ qd, Jv)
+            qdd = (K * (target - q) - D * qd + self.tau_ext + tau_add) / M
+            qd = qd + qdd * h
+            np.minimum(np.maximum(qd, v_min, out=qd), v_max, out=qd)
+            q = q + qd * h
+            stopped = q < lo
+            stopped |= q > hi
+            if stopped.any():
                 self.limit_hits += 1
-                stopped = (q < lo) | (q > hi)
-                np.clip(q, lo, hi, out=q)
+                np.minimum(np.maximum(q, lo, out=q), hi, out=q)
                 qd[stopped] = 0.0
-            self.q, self.qd = q, qd
+        self.q, self.qd = q, qd
         self.q_cmd = np.array(q_cmd, dtype=float)
         if contact:
-            T, J = self.model.fk_and_jacobian(self.q, PROBE)
-            self._contact_torque(T[:3, 3], J[:3] @ self.qd, J[:3])
+            T, J = self._probe_kinematics()
+            self._contact_torque(T[:3, 3], J[:3] @ qd, J[:3])
 
     def measured_position(self) -> np.ndarray:
         if self.params.position_noise_rad > 0:
@@ -153,4 +175,4 @@ class ImpedanceArm:
     def hold_here(self) -> None:
         """Stops where the arm is (a safety stop or a hold without a target)."""
         self.q_cmd = self.q.copy()
-        self.qd[:] = 0.0
+        self.qd = np.zeros_like(self.qd)

@@ -11,6 +11,7 @@ quality averaging (`quality_time_constant_s`) and FRI faults (`faults: {monitor_
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from typing import Any
@@ -21,6 +22,29 @@ from spinemotion.config import RigConfig
 from spinemotion.mock_hw.kuka.world import PhantomTruth, ProbeTruth
 
 log = logging.getLogger(__name__)
+
+
+def quat_xyzw(R: list[list[float]]) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w; w >= 0) of a rotation matrix, as `geometry.to_quat` gives it.
+
+    Shepperd's method on plain floats, the algorithm of scipy's `Rotation.from_matrix`: scipy takes
+    about 130 us per call here, which at the 250 Hz of `sim/probe` was a twentieth of a core.
+    """
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    trace = r00 + r11 + r22
+    largest = max(r00, r11, r22, trace)
+    if largest == trace:
+        x, y, z, w = r21 - r12, r02 - r20, r10 - r01, 1.0 + trace
+    elif largest == r00:
+        x, y, z, w = 1.0 + 2.0 * r00 - trace, r01 + r10, r02 + r20, r21 - r12
+    elif largest == r11:
+        x, y, z, w = r01 + r10, 1.0 + 2.0 * r11 - trace, r12 + r21, r02 - r20
+    else:
+        x, y, z, w = r02 + r20, r12 + r21, 1.0 + 2.0 * r22 - trace, r10 - r01
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if w < 0.0:
+        norm = -norm
+    return x / norm, y / norm, z / norm, w / norm
 
 
 class BusWorld:
@@ -34,14 +58,12 @@ class BusWorld:
         self._sub = bus.subscriber("sim/phantom", SimPhantomState, maxlen=1)
 
     def publish_probe(self, truth: ProbeTruth) -> None:
-        from spinemotion.geometry import to_quat
-
         m = self._msg
-        quat, pos = to_quat(truth.T_R_F)
+        T = truth.T_R_F
         m.stamp_ns = truth.stamp_ns
-        m.T_R_F.position.x, m.T_R_F.position.y, m.T_R_F.position.z = pos.tolist()
+        m.T_R_F.position.x, m.T_R_F.position.y, m.T_R_F.position.z = T[:3, 3].tolist()
         o = m.T_R_F.orientation
-        o.x, o.y, o.z, o.w = quat.tolist()
+        o.x, o.y, o.z, o.w = quat_xyzw(T[:3, :3].tolist())
         m.contact_force.x, m.contact_force.y, m.contact_force.z = truth.contact_force_R.tolist()
         m.in_contact = truth.in_contact
         m.joint_position[:] = truth.q.tolist()
