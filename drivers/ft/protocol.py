@@ -84,8 +84,9 @@ def pdo_ids(node_id: int) -> tuple[int, int]:
 
 def encode_pdo(counts: np.ndarray | tuple[int, int, int], status: int, counter: int) -> bytes:
     """8 data bytes of one PDO; counts are clipped to int16 (the device side sets OVERLOAD)."""
-    c = np.clip(np.rint(np.asarray(counts, dtype=float)), -INT16_MAX, INT16_MAX).astype(int)
-    return _PDO.pack(int(c[0]), int(c[1]), int(c[2]), status & 0xFF, counter & 0xFF)
+    # plain floats: numpy's clip/rint/astype on three values took 12 us, per frame, at 2 kHz
+    c = [round(min(max(float(v), -INT16_MAX), INT16_MAX)) for v in counts[:3]]
+    return _PDO.pack(c[0], c[1], c[2], status & 0xFF, counter & 0xFF)
 
 
 def decode_pdo(arbitration_id: int, data: bytes, node_id: int) -> Pdo | None:

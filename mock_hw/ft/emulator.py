@@ -147,7 +147,9 @@ class FtSensorModel:
                     self._bus_off_announced = True
                     return [(ERROR_FRAME, protocol.CAN_ERR_BUSOFF.to_bytes(4, "big"))]
                 return []
-            self._drift += dt_s * np.repeat([self.faults.drift_N_per_s, self.faults.drift_Nm_per_s], 3)
+            f = self.faults
+            if f.drift_N_per_s or f.drift_Nm_per_s:  # adding zeros every millisecond changes nothing
+                self._drift += dt_s * _per_channel(f.drift_N_per_s, f.drift_Nm_per_s)
             if not self.operational:
                 return []
             frames = self._fault_emcy(now)
@@ -165,7 +167,7 @@ class FtSensorModel:
         force = protocol.to_counts(values[:3], self.counts_per_newton)
         torque = protocol.to_counts(values[3:], self.counts_per_newton_metre)
         status = Status.TARED * self._tared
-        if np.any(np.abs(np.concatenate([force, torque])) > protocol.INT16_MAX):
+        if max(np.abs(force).max(), np.abs(torque).max()) > protocol.INT16_MAX:
             status |= Status.OVERLOAD
         if now < self._fault_until:
             status |= self._fault_status
@@ -190,8 +192,13 @@ class FtSensorModel:
     def _raw(self) -> np.ndarray:
         """What the gauges read now, in N and Nm: truth + drift + noise."""
         force, torque = self._wrench()
-        noise = self._rng.normal(0.0, 1.0, 6) * np.repeat([self.faults.noise_N, self.faults.noise_Nm], 3)
+        noise = self._rng.normal(0.0, 1.0, 6) * _per_channel(self.faults.noise_N, self.faults.noise_Nm)
         return np.concatenate([force, torque]) + self._drift + noise
+
+
+def _per_channel(force_value: float, torque_value: float) -> np.ndarray:
+    """(f, f, f, t, t, t): np.repeat costs 3 us, a tenth of a sample's budget at 1 kHz."""
+    return np.array((force_value, force_value, force_value, torque_value, torque_value, torque_value))
 
 
 class SensorLoop:
