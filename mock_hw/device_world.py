@@ -124,30 +124,48 @@ def resting_probe(truth: RigTruth, force_N: float = 5.0, stamp_ns: int = 0,
     return ProbeTruth(stamp_ns, T_R_F, np.array([0.0, 0.0, force_N]), force_N > 0)
 
 
+def probe_truth_of(msg) -> ProbeTruth:
+    """A `sim/probe` message (SimProbeState) as a ProbeTruth; an all-zero quaternion is no rotation."""
+    p, q = msg.T_R_F.position, msg.T_R_F.orientation
+    quat = [q.x, q.y, q.z, q.w] if (q.x, q.y, q.z, q.w) != (0, 0, 0, 0) else [0, 0, 0, 1]
+    f = msg.contact_force
+    return ProbeTruth(int(msg.stamp_ns), from_quat(quat, [p.x, p.y, p.z]), np.array([f.x, f.y, f.z]),
+                      bool(msg.in_contact))
+
+
 class BusWorld:
-    """The world as the robot and phantom emulators publish it on `sim/probe` and `sim/phantom`."""
+    """The world as the robot and phantom emulators publish it on `sim/probe` and `sim/phantom`.
+
+    A probe message is decoded when it is first read, not when it arrives: `sim/probe` comes at
+    250 Hz and the US and tracker emulators read it at their frame rates (30, 50 Hz), so decoding
+    every one (a scipy rotation each) was wasted work. Until the next message arrives, every read
+    returns the same ProbeTruth object (the F/T emulator keys its cache on that).
+    """
 
     def __init__(self, bus: Bus) -> None:
         from spinemotion.msgs import SimPhantomState, SimProbeState
 
-        self._probe: ProbeTruth | None = None
+        self._probe_msg = None
+        self._probe: tuple[object, ProbeTruth] | None = None   # (message, its decoding)
         self._phantom: PhantomTruth | None = None
         bus.subscriber("sim/probe", SimProbeState, self._on_probe, maxlen=1)
         bus.subscriber("sim/phantom", SimPhantomState, self._on_phantom, maxlen=1)
 
     def _on_probe(self, msg) -> None:
-        p, q = msg.T_R_F.position, msg.T_R_F.orientation
-        quat = [q.x, q.y, q.z, q.w] if (q.x, q.y, q.z, q.w) != (0, 0, 0, 0) else [0, 0, 0, 1]
-        f = msg.contact_force
-        self._probe = ProbeTruth(int(msg.stamp_ns), from_quat(quat, [p.x, p.y, p.z]),
-                                 np.array([f.x, f.y, f.z]), bool(msg.in_contact))
+        self._probe_msg = msg
 
     def _on_phantom(self, msg) -> None:
         self._phantom = PhantomTruth(int(msg.stamp_ns), msg.anatomy, int(msg.seed), msg.direction,
                                      float(msg.fraction), float(msg.time_s))
 
     def probe_state(self) -> ProbeTruth | None:
-        return self._probe
+        msg, decoded = self._probe_msg, self._probe
+        if msg is None:
+            return None
+        if decoded is None or decoded[0] is not msg:
+            decoded = (msg, probe_truth_of(msg))
+            self._probe = decoded
+        return decoded[1]
 
     def phantom_state(self) -> PhantomTruth | None:
         return self._phantom
