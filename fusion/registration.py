@@ -48,10 +48,14 @@ def _chain_icp() -> IcpParams:
 
 
 class ChainCorrectionParams(BaseModel):
+    """The chain ICP and its starts: shifts of the neutral pose along the spine's axis, m."""
+
     model_config = ConfigDict(extra="forbid")
 
     enabled: bool = True
     icp: IcpParams = Field(default_factory=_chain_icp)
+    start_offsets: list[float] = Field(default_factory=lambda: [3e-3 * k for k in range(-5, 6)], min_length=1)
+    score_distance: float = Field(5e-3, gt=0)  # cap of the mean distance that picks the best start
 
 
 class CoarseParams(BaseModel):
@@ -199,10 +203,44 @@ def correct_chain(
     """E such that the measured cloud = E @ true cloud, from the fixed bottom vertebra's points."""
     if not params.enabled:
         return np.eye(4), {"enabled": False}
-    T0 = model.T_C_L0[model.fixed]
-    sup = model.axes.superior
-    T_fit, report = constrained_icp(target, points, T0, sup, sup, params.icp)
-    return T_fit @ inv(T0), report
+    return chain_error(target, points, model.T_C_L0[model.fixed], model.axes.superior, params)
+
+
+def chain_error(
+    target: SurfaceTarget,
+    points: np.ndarray,
+    T_C_L: np.ndarray,
+    axis: np.ndarray,
+    params: ChainCorrectionParams,
+) -> tuple[np.ndarray, dict]:
+    """E (measured = E @ true) from a vertebra that has not moved (pose T_C_L) and its points.
+
+    The ICP runs from several shifts of the pose along the spine's `axis`, and the fit with the
+    lowest capped mean distance wins (ranking short runs on a subsample picked a wrong basin on a
+    direct harsh trial, seed 1 left lateral: 2.96 mm instead of 0.17 mm). A
+    posterior patch repeats itself along that axis (laminae, spinous process, facets), so a chain
+    error of several mm along it (the calibration's rotation acts through the probe's lever arm)
+    can leave the neutral start in a wrong basin: with a fifth of the points off the bone
+    (outliers, segmentation artefacts) the robust scale stays wide, and the fit trades the shift
+    for a rotation up to the trust bound instead.
+    """
+    best, report = None, {}
+    for offset in sorted(params.start_offsets, key=abs):  # the neutral start first: it wins ties
+        T_fit, report = constrained_icp(target, points, _shifted(T_C_L, axis, offset), axis, axis, params.icp)
+        E = T_fit @ inv(T_C_L)
+        if "skipped" in report or np.linalg.norm(E[:3, 3]) > params.icp.trust_translation:
+            continue
+        cost = _fit_cost(target, points, T_fit, params.score_distance)
+        if best is None or cost < best[0]:
+            best = (cost, offset, E, report)
+    if best is None:  # too few points or correspondences from every start: nothing to correct by
+        return np.eye(4), report
+    cost, offset, E, report = best
+    return E, {**report, "start_offset_mm": offset * 1e3, "fit_cost_mm": cost * 1e3}
+
+
+def _shifted(T: np.ndarray, axis: np.ndarray, offset: float) -> np.ndarray:
+    return make_T(t=offset * axis) @ T
 
 
 def coarse_align(

@@ -171,3 +171,29 @@ def test_an_unlabelled_cloud_registers_as_well() -> None:
     assert labelled > 0.9 * len(result.cloud), (labelled, len(result.cloud))
     median = float(np.median(np.concatenate(list(errors.values()))))
     assert median < 1.0e-3, (median, result.reports["coarse"])
+
+
+def test_chain_correction_finds_a_large_shift_along_the_spine_through_outliers() -> None:
+    """The fixed L5's points of an end-to-end harsh sweep (procedural seed 0, left lateral: B-mode,
+    U-Net, labelling, compounding, 10 % outliers; saved from `registration_trial` with
+    `--sweep-frame-mm 2`): the chain is ~6 mm off along the spine. From the neutral start alone
+    the ICP stops at the 3-degree rotation bound; the starts along the axis find the fit. L5 does
+    not move, so its model pose is the truth the points are scored on."""
+    from pathlib import Path
+
+    from spinemotion.fusion.icp import SurfaceTarget
+    from spinemotion.fusion.registration import ChainCorrectionParams, chain_error
+    from spinemotion.geometry import inv, transform_points
+
+    data = np.load(Path(__file__).parent / "data" / "chain_e2e_harsh_L5.npz")
+    target = SurfaceTarget(data["samples_L"].astype(float), data["normals_L"].astype(float))
+    points, T_C_L, axis = data["points_C"].astype(float), data["T_C_L0"], data["superior"]
+
+    def median_off_bone_mm(params: ChainCorrectionParams) -> float:
+        E, _ = chain_error(target, points, T_C_L, axis, params)
+        distance = target.match(transform_points(inv(E), points), T_C_L)[0]
+        return float(np.median(distance)) * 1e3
+
+    # measured: 0.58 mm (a quarter of the points are off the bone) vs 2.32 mm
+    assert median_off_bone_mm(ChainCorrectionParams()) < 0.8
+    assert median_off_bone_mm(ChainCorrectionParams(start_offsets=[0.0])) > 1.5
