@@ -212,12 +212,21 @@ class RobotLink:
     def __init__(self, bus: object) -> None:
         self.bus = bus
         self.state: RobotState | None = None
+        self.state_received = float("-inf")  # time.monotonic() of the latest robot/state
         self.trips: list[ScanState] = []
         bus.subscriber("robot/state", RobotState, self._on_state, maxlen=1)  # type: ignore[attr-defined]
         bus.subscriber("scan/state", ScanState, self._on_scan, maxlen=16)  # type: ignore[attr-defined]
 
     def _on_state(self, msg: RobotState) -> None:
         self.state = msg
+        self.state_received = time.monotonic()
+
+    def state_age_s(self) -> float:
+        """Seconds since the latest robot/state (the robot node stops publishing when FRI drops)."""
+        return time.monotonic() - self.state_received
+
+    def trips_since(self, stamp_ns: int) -> list[ScanState]:
+        return [t for t in self.trips if t.stamp_ns >= stamp_ns]
 
     def _on_scan(self, msg: ScanState) -> None:
         if msg.step == "robot" and msg.trip_reason:

@@ -25,6 +25,9 @@ from spinemotion.errors import BusError, ConfigError, DeviceTimeoutError, Spinem
 from spinemotion.geometry import inv
 from spinemotion.msgs import CommandReply, SimpleRequest
 
+# robot/state comes at 20-100 Hz while FRI commands; this long without one, the hold is over
+ROBOT_STATE_STALE_S = 1.0
+
 OPTIONAL_NODES = {
     "us": "no ultrasound frames: sweeps record nothing to compound",
     "perception": "perception node not running: sweeps are not segmented or compounded, and live "
@@ -342,13 +345,25 @@ class LiveTracking:
 
     @staticmethod
     def _hold_until_done(ctx: ScanContext, started: float) -> None:
+        """Holds for the tracking duration (or until confirmed); ends with a ScanError as soon as the robot
+        stops holding: another controller, a trip, or no robot/state (the robot node publishes none once
+        FRI has dropped out of commanding; a 30-minute soak tracked a safety-held robot for 23 minutes)."""
         duration = ctx.config.scan.tracking_duration_s
+        started_ns = time.time_ns()
         while duration <= 0 or time.monotonic() - started < duration:
             if duration <= 0 and ctx.control.wait_confirm(timeout_s=0.2):
                 return
             if duration > 0:
                 ctx.control.sleep(0.2)
                 ctx.progress((time.monotonic() - started) / duration)
+            trips = ctx.robot.trips_since(started_ns)
+            if trips:
+                raise ScanError("the hold on the tracked vertebra ended: the robot tripped",
+                                trip_reason=trips[-1].trip_reason)
+            age = ctx.robot.state_age_s()
+            if age > ROBOT_STATE_STALE_S:
+                raise ScanError(f"the hold on the tracked vertebra ended (no robot/state for {age:.1f} s)",
+                                trip_reason=_robot_trip(ctx, started_ns))
             controller = ctx.robot.state.controller if ctx.robot.state else ""
             if controller != "sweep/hold":
                 raise ScanError(f"the hold on the tracked vertebra ended (robot: {controller or 'no state'})",

@@ -182,3 +182,40 @@ def test_lost_fri_mid_sweep_ends_in_a_clear_error_with_the_robot_held(rig: dict,
     while rig["robot"][0].session_state != 4 and time.monotonic() < deadline:
         time.sleep(0.1)
     assert rig["robot"][0].session_state == 4, "not commanding again after robot-cmd reset"
+
+
+@pytest.mark.parametrize("ending", ["trip", "silence"])
+def test_the_live_tracking_hold_ends_when_the_robot_trips_or_falls_silent(rig_config, tmp_path, ending):
+    """The hold watches the robot: a trip on scan/state, or robot/state stopping (the robot node publishes
+    none once FRI has dropped), ends it with the reason (a soak tracked a safety-held robot for 23 min)."""
+    from spinemotion.control.protocol import Reporter, RobotLink, RunControl, ScanContext, ScanError
+    from spinemotion.control.steps import LiveTracking
+
+    rig_config.scan.tracking_duration_s = 30.0
+    with Bus.from_config(rig_config, "control") as bus, Bus.from_config(rig_config, "robot") as robot_bus:
+        state = robot_bus.publisher("state", RobotState)
+        trip = robot_bus.publisher("state", ScanState, node="scan")
+        ctx = ScanContext(rig_config, bus, RobotLink(bus), Reporter(lambda _m: None), RunControl(), tmp_path)
+        holding = threading.Event()
+
+        def robot() -> None:  # holds at 20 Hz for a second, then trips or falls silent
+            started = time.monotonic()
+            while not holding.is_set() and time.monotonic() - started < 10.0:
+                state.put(RobotState(stamp_ns=time.time_ns(), controller="sweep/hold", session_state=4))
+                if time.monotonic() - started > 1.0:
+                    if ending == "trip":
+                        trip.put(ScanState(stamp_ns=time.time_ns(), step="robot", status="safety_held",
+                                           trip_reason="fri_link: no monitoring message for 101 ms"))
+                    return
+                time.sleep(0.05)
+
+        publisher = threading.Thread(target=robot, daemon=True)
+        publisher.start()
+        started = time.monotonic()
+        with pytest.raises(ScanError, match="the hold on the tracked vertebra ended") as ended:
+            LiveTracking._hold_until_done(ctx, started)
+        holding.set()
+    if ending == "trip":
+        assert "tripped" in str(ended.value) and "101 ms" in ended.value.trip_reason
+    else:
+        assert "no robot/state" in str(ended.value)
