@@ -135,6 +135,8 @@ class KalmanParams(BaseModel):
     process_accel: float = Field(0.2, gt=0)  # variance of the white-noise acceleration of s, 1/s^4
     displacement_sigma: float = Field(0.3e-3, gt=0)  # measurement noise of the displacement, m
     initial_variance: float = Field(0.05, gt=0)
+    # with no valid measurement for this long, s is held instead of extrapolated at its last rate
+    coast_s: float = Field(0.5, gt=0)
 
 
 @dataclass
@@ -157,6 +159,7 @@ class BendTracker:
         self.kf.P = np.diag([self.params.initial_variance, self.params.initial_variance])
         self.kf.H = np.array([[1.0, 0.0]])
         self._last_ns: int | None = None
+        self._last_valid_ns: int | None = None
         self.rejected = 0
 
     def update(self, stamp_ns: int, displacement: np.ndarray) -> BendEstimate:
@@ -175,8 +178,15 @@ class BendTracker:
             s_meas, slope = self.observer.s_of(displacement)
             sigma_s = self.params.displacement_sigma / max(slope, 1e-6)
             self.kf.update(np.array([[s_meas]]), R=np.array([[sigma_s**2]]))
+            self._last_valid_ns = stamp_ns
         else:
             self.rejected += 1
+            if self._last_valid_ns is None or (stamp_ns - self._last_valid_ns) * 1e-9 > self.params.coast_s:
+                # nothing seen for a while (the probe lost the bone, the robot stopped holding): a
+                # constant-velocity filter would carry s away at its last rate (a soak's went to -700)
+                self.kf.x[1, 0] = 0.0
+        # s stays within the range the observer's table covers, the model's plausible bends
+        self.kf.x[0, 0] = float(np.clip(self.kf.x[0, 0], self.observer.s_table[0], self.observer.s_table[-1]))
         return BendEstimate(
             stamp_ns=stamp_ns,
             s=float(self.kf.x[0, 0]),

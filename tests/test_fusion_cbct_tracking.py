@@ -88,6 +88,16 @@ def test_kalman_tracking_recovers_s_from_noisy_displacements(cbct_volume) -> Non
     with pytest.raises(ValueError, match="older"):
         tracker.update(int(1e9), np.zeros(2))
 
+    # the bone lost mid-bend (s rising at 0.4/s): s is held, not carried away at that rate
+    tracker = BendTracker(observer, KalmanParams(displacement_sigma=0.2e-3))
+    for k in range(45):
+        estimate = tracker.update(int(k / 30 * 1e9), observer.displacement(0.4 * k / 30))
+    seen = estimate.s
+    for k in range(45, 45 + 30 * 30):  # 30 s of frames without a valid displacement
+        estimate = tracker.update(int(k / 30 * 1e9), np.array([np.nan, np.nan]))
+    assert abs(estimate.s - seen) < 0.4 * KalmanParams().coast_s + 0.05, (seen, estimate.s)
+    assert observer.s_table[0] <= estimate.s <= observer.s_table[-1]
+
 
 def test_piecewise_model_is_continuous_at_its_knots() -> None:
     from spinemotion.fusion.kinematics import KinematicModel
