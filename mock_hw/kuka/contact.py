@@ -7,6 +7,7 @@ phantom's gelatin surface is used through the same interface (`PhantomSurface`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -69,7 +70,7 @@ class PhantomSurface:
 
     def _height_and_slope(self, x: float, y: float) -> tuple[float, float, float]:
         u, v = (x - self.x0) / self.step, (y - self.y0) / self.step
-        i, j = int(np.floor(u)), int(np.floor(v))
+        i, j = math.floor(u), math.floor(v)
         if not (0 <= i < self.heights.shape[0] - 1 and 0 <= j < self.heights.shape[1] - 1):
             return float("nan"), 0.0, 0.0
         a, b = u - i, v - j
@@ -82,10 +83,11 @@ class PhantomSurface:
 
     def depth(self, p_R: np.ndarray) -> tuple[float, np.ndarray]:
         h, dhdx, dhdy = self._height_and_slope(float(p_R[0]), float(p_R[1]))
-        if not np.isfinite(h):
+        if not math.isfinite(h):
             return -1.0, np.array([0.0, 0.0, 1.0])
-        n = np.array([-dhdx, -dhdy, 1.0])
-        n /= np.linalg.norm(n)
+        # the unit normal on floats: np.linalg.norm of a 3-vector cost more than the rest of the query
+        norm = math.sqrt(dhdx * dhdx + dhdy * dhdy + 1.0)
+        n = np.array([-dhdx / norm, -dhdy / norm, 1.0 / norm])
         return float((h - p_R[2]) * n[2]), n
 
 
