@@ -11,7 +11,6 @@ quality averaging (`quality_time_constant_s`) and FRI faults (`faults: {monitor_
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from typing import Any
@@ -19,32 +18,10 @@ from typing import Any
 import numpy as np
 
 from spinemotion.config import RigConfig
+from spinemotion.mock_hw.device_world import quat_xyzw
 from spinemotion.mock_hw.kuka.world import PhantomTruth, ProbeTruth
 
 log = logging.getLogger(__name__)
-
-
-def quat_xyzw(R: list[list[float]]) -> tuple[float, float, float, float]:
-    """Unit quaternion (x, y, z, w; w >= 0) of a rotation matrix, as `geometry.to_quat` gives it.
-
-    Shepperd's method on plain floats, the algorithm of scipy's `Rotation.from_matrix`: scipy takes
-    about 130 us per call here, which at the 250 Hz of `sim/probe` was a twentieth of a core.
-    """
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
-    trace = r00 + r11 + r22
-    largest = max(r00, r11, r22, trace)
-    if largest == trace:
-        x, y, z, w = r21 - r12, r02 - r20, r10 - r01, 1.0 + trace
-    elif largest == r00:
-        x, y, z, w = 1.0 + 2.0 * r00 - trace, r01 + r10, r02 + r20, r21 - r12
-    elif largest == r11:
-        x, y, z, w = r01 + r10, 1.0 + 2.0 * r11 - trace, r12 + r21, r02 - r20
-    else:
-        x, y, z, w = r02 + r20, r12 + r21, 1.0 + 2.0 * r22 - trace, r10 - r01
-    norm = math.sqrt(x * x + y * y + z * z + w * w)
-    if w < 0.0:
-        norm = -norm
-    return x / norm, y / norm, z / norm, w / norm
 
 
 class BusWorld:

@@ -22,6 +22,7 @@ from scipy.spatial.transform import Rotation
 from spinemotion.drivers.tracker import protocol
 from spinemotion.drivers.tracker.protocol import PortStatus
 from spinemotion.errors import ProtocolError
+from spinemotion.mock_hw.device_world import quat_xyzw
 
 log = logging.getLogger(__name__)
 
@@ -343,7 +344,7 @@ class NdiEmulator:
         tool["port_status"] = status | volume
         if volume & PortStatus.OUT_OF_VOLUME and not option & protocol.REPLY_ALL_TRANSFORMS:
             return {**tool, "missing": True}
-        q = Rotation.from_matrix(T[:3, :3]).as_quat()  # x y z w
+        q = quat_xyzw(T[:3, :3].tolist(), canonical=False)  # x y z w, as scipy's from_matrix
         rms_mm = abs(self._rng.normal(0.0, 0.1)) + self.faults.noise_m * 1e3
         return {**tool, "q_wxyz": [q[3], q[0], q[1], q[2]], "t_mm": T[:3, 3] * 1e3, "rms_mm": rms_mm}
 
