@@ -109,6 +109,20 @@ def register(groups) -> None:
         emit(run_bench(anatomy, seed, frames, cbct_spacing_mm * 1e-3), json_out)
 
 
+    @groups.bench.command("emulators")
+    def bench_emulators(
+        json_out: Path | None = typer.Option(None, "--json", help="Also write the result here."),
+        cycles: int = typer.Option(5000, "--cycles", help="KUKA cycles and F/T samples timed."),
+        frames: int = typer.Option(60, "--frames", help="B-mode frames timed."),
+        config: Path = typer.Option(Path("configs/mock.yaml"), "--config", help="The mock rig (US ROI)."),
+    ) -> None:
+        """CPU per cycle of the KUKA, F/T and US emulators, and their share of a core at the rig's rates."""
+        from spinemotion.benchio import emit
+        from spinemotion.mock_hw.emulator_bench import run_bench as run_emulator_bench
+
+        emit(run_emulator_bench(cycles, frames, str(config)), json_out)
+
+
 def run_bench(anatomy: str, seed: int, frames: int, cbct_spacing_m: float) -> dict:
     """Times the simulators on one CPU core (affinity pinned, OpenCV single-threaded)."""
     import os
