@@ -1,4 +1,4 @@
-"""Core commands: up, node, record, replay, config, bench bus."""
+"""Core commands: up, node, record, replay, config, bench bus, bench recorder."""
 
 from __future__ import annotations
 
@@ -181,3 +181,15 @@ def register(groups) -> None:
         from spinemotion.benchio import emit
 
         emit({"bench": "bus", **bench.run(duration_s=duration)}, json_out)
+
+    @groups.bench.command("recorder")
+    def bench_recorder(
+        json_out: Path = typer.Option(None, "--json", help="Also write the result here."),
+        sim_s: int = typer.Option(600, "--sim-s", help="Simulated seconds of the soak's message mix."),
+        mcap_index: bool = typer.Option(False, "--mcap-index", help="Keep mcap's own chunk index objects."),
+    ) -> None:
+        """MCAP sink memory growth per simulated minute and per chunk over the soak's message mix."""
+        from spinemotion import bench_recorder as bench
+        from spinemotion.benchio import emit
+
+        emit({"bench": "recorder", **bench.run(sim_s=sim_s, mcap_index=mcap_index)}, json_out)

@@ -13,6 +13,7 @@ import contextlib
 import errno
 import logging
 import queue
+import struct
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -21,7 +22,9 @@ from pathlib import Path
 from typing import BinaryIO
 
 from google.protobuf.message import DecodeError
+from mcap.data_stream import RecordBuilder
 from mcap.reader import make_reader
+from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
 
 from spinemotion.bus import Bus, RawSample
@@ -81,6 +84,58 @@ class _WriteThrough:
         self._file.close()
 
 
+@dataclass(frozen=True, slots=True)
+class PackedRecord:
+    """One record already serialized: the writer's summary writes it as it is."""
+
+    data: bytes
+
+    def write(self, stream: RecordBuilder) -> None:
+        stream.write(self.data)
+
+
+class PackedChunkIndexes:
+    """The writer's chunk indexes, kept until the summary, as their serialized records in one buffer.
+
+    mcap's Writer keeps a ChunkIndex object per chunk until `finish()`, with a dict of channel ->
+    message-index offset: ~2.2 kB of Python objects for a chunk of ~20 channels, at the soak's ~3
+    chunks/s (1 MB each) most of the recorder's linear growth (issue 10). Its record is ~300 bytes, and
+    the summary gets the same bytes either way.
+    """
+
+    def __init__(self) -> None:
+        self._buffer = bytearray()
+        self._count = 0
+
+    def append(self, index: ChunkIndex) -> None:
+        builder = RecordBuilder()
+        index.write(builder)
+        self._buffer += builder.end()
+        self._count += 1
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __iter__(self) -> Iterator[PackedRecord]:
+        offset = 0
+        while offset < len(self._buffer):
+            (length,) = struct.unpack_from("<Q", self._buffer, offset + 1)  # after the opcode byte
+            end = offset + 9 + length
+            yield PackedRecord(bytes(self._buffer[offset:end]))
+            offset = end
+
+
+def pack_chunk_indexes(writer: Writer) -> bool:
+    """Has `writer` keep its chunk indexes packed (PackedChunkIndexes); False, with a warning, when
+    this mcap version keeps them elsewhere (the file is the same either way, only bigger in memory)."""
+    attr = "_Writer__chunk_indices"  # mcap 1.x: a list it appends to and iterates in finish()
+    if getattr(writer, attr, None) != []:
+        log.warning("mcap Writer without a chunk index list: its indexes stay ~2 kB per chunk")
+        return False
+    setattr(writer, attr, PackedChunkIndexes())
+    return True
+
+
 class McapSink:
     """Writes raw samples to one MCAP file; registers each schema and channel on first sight.
 
@@ -100,6 +155,7 @@ class McapSink:
         except OSError as err:
             raise RecordingError(f"{self.path}: cannot open for recording: {os_cause(err)}") from err
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        pack_chunk_indexes(self._writer)
         try:
             self._writer.start(profile="protobuf", library="spinemotion")
         except OSError as err:
