@@ -29,6 +29,8 @@ from spinemotion.errors import BusError, CommandRejected, DeviceTimeoutError
 from spinemotion.keys import KeyLayout
 
 log = logging.getLogger(__name__)
+CALL_RETRY_S = 0.05  # between the tries of a command query that nothing served yet
+NO_ROUTE_WAIT_S = 3.0  # how long a call waits for a route to the key to appear (a dead node fails fast)
 
 M = TypeVar("M", bound=Message)
 Req = TypeVar("Req", bound=Message)
@@ -375,30 +377,40 @@ class Bus:
              timeout_s: float = 2.0) -> Rep:
         """Sends a command query and returns the decoded reply.
 
-        Raises DeviceTimeoutError when no node answers in time and BusError for an error reply.
+        Zenoh ends a query at once when no queryable is known for the key, which is also what a session
+        opened a moment ago sees until the routes reach it (a one-shot `spinemotion robot-cmd`): the
+        query is sent again for up to NO_ROUTE_WAIT_S (or `timeout_s`, if shorter). Raises
+        DeviceTimeoutError when no node answers in time and BusError for an error reply.
         """
         key = self.keys.command_key(node, verb)
-        sent = time.monotonic()
-        replies = self.session.get(  # no consolidation: hand over the first reply as it arrives
-            key, payload=request.SerializeToString(), encoding=encoding_for(type(request)), timeout=timeout_s,
-            consolidation=zenoh.ConsolidationMode.NONE,
-        )
-        for reply in replies:
-            if reply.ok is None:
-                text = reply.err.payload.to_bytes().decode(errors="replace")
-                if text == "Timeout":  # Zenoh's own error reply when the query's time is up
-                    raise DeviceTimeoutError(f"{key}: no reply within {timeout_s} s")
-                raise BusError(f"{key}: {text}")
-            msg = reply_type()
-            try:
-                msg.ParseFromString(reply.ok.payload.to_bytes())
-            except DecodeError as err:
-                raise BusError(f"{key}: reply is not a valid {reply_type.DESCRIPTOR.full_name}") from err
-            return msg
-        waited = time.monotonic() - sent
-        if waited < 0.5 * timeout_s:  # Zenoh ended the query at once: nothing serves the key
-            raise DeviceTimeoutError(f"{key}: no node serves it (is the {node} node running?)")
-        raise DeviceTimeoutError(f"{key}: no reply within {timeout_s} s (is the {node} node running?)")
+        payload, encoding = request.SerializeToString(), encoding_for(type(request))
+        deadline = time.monotonic() + timeout_s
+        route_deadline = time.monotonic() + min(timeout_s, NO_ROUTE_WAIT_S)
+        while True:
+            remaining = deadline - time.monotonic()
+            replies = self.session.get(  # no consolidation: hand over the first reply as it arrives
+                key, payload=payload, encoding=encoding, timeout=max(remaining, 0.01),
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+            for reply in replies:
+                if reply.ok is None:
+                    text = reply.err.payload.to_bytes().decode(errors="replace")
+                    if text == "Timeout":  # Zenoh's own error reply when the query's time is up
+                        raise DeviceTimeoutError(f"{key}: no reply within {timeout_s} s")
+                    raise BusError(f"{key}: {text}")
+                msg = reply_type()
+                try:
+                    msg.ParseFromString(reply.ok.payload.to_bytes())
+                except DecodeError as err:
+                    raise BusError(f"{key}: reply is not a valid {reply_type.DESCRIPTOR.full_name}") from err
+                return msg
+            if deadline - time.monotonic() < 0.5 * max(remaining, 0.0):  # it waited: nobody answered
+                raise DeviceTimeoutError(f"{key}: no reply within {timeout_s} s (is the {node} node up?)")
+            if time.monotonic() + CALL_RETRY_S >= route_deadline:
+                waited = min(timeout_s, NO_ROUTE_WAIT_S)
+                raise DeviceTimeoutError(
+                    f"{key}: no node serves it within {waited:g} s (is the {node} node running?)")
+            time.sleep(CALL_RETRY_S)
 
     # -- liveliness ------------------------------------------------------------------------------
 

@@ -117,8 +117,8 @@ def test_commands_reply_reject_fail_and_time_out(pair):
         a.call("beta", "hold", SimpleRequest(reason="crash"), CommandReply)
     with pytest.raises(DeviceTimeoutError, match=r"no reply within 0\.3 s"):
         a.call("beta", "hold", SimpleRequest(reason="slow"), CommandReply, timeout_s=0.3)
-    with pytest.raises(DeviceTimeoutError, match=r"no node serves it \(is the nobody node running"):
-        a.call("nobody", "hold", SimpleRequest(), CommandReply, timeout_s=2.0)
+    with pytest.raises(DeviceTimeoutError, match=r"no node serves it within 1 s \(is the nobody node"):
+        a.call("nobody", "hold", SimpleRequest(), CommandReply, timeout_s=1.0)
     assert b.counters.queries_served >= 2
 
 
