@@ -138,6 +138,7 @@ class SweepRig:
         self.client.add_estimator(self.estimator)
         self.client.open()
         self._spawn(self._loop, "fri-loop")
+        self.client.wait_ready()
         self.channel = SunriseChannel(*self.emulator.sunrise_address)
         self.channel.connect()
         self.channel.fri_start("127.0.0.1", self.client.port, self.period_s, timeout_s=10.0)

@@ -370,10 +370,19 @@ def run_scan(config: RigConfig, stop: threading.Event | None = None, steps: Sequ
         publisher = bus.publisher("state", ScanState, node="scan")  # type: ignore[attr-defined]
         ctx = ScanContext(config, bus, RobotLink(bus), Reporter(publisher.put), RunControl(), out)
         _serve_control(bus, ctx.control)
+        finished = threading.Event()
         if stop is not None:
-            threading.Thread(target=lambda: (stop.wait(), ctx.control.abort("node stopped")),
-                             name="scan-stop", daemon=True).start()
-        return ScanProtocol(ctx, steps if steps is not None else default_steps(config)).run()
+            def abort_when_stopped() -> None:  # until the node stops or the scan ends, not longer
+                while not finished.is_set():
+                    if stop.wait(0.2):
+                        ctx.control.abort("node stopped")
+                        return
+
+            threading.Thread(target=abort_when_stopped, name="scan-stop", daemon=True).start()
+        try:
+            return ScanProtocol(ctx, steps if steps is not None else default_steps(config)).run()
+        finally:
+            finished.set()
     finally:
         if own_bus:
             bus.close()  # type: ignore[attr-defined]

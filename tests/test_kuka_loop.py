@@ -64,6 +64,16 @@ class Rig:
         return predicate()
 
 
+def link_report(emulator: EmulatorProcess, client: FriClient) -> str:
+    """What both ends saw of the link since the rig started: for a failure message."""
+    s = emulator.stats()
+    lat = np.asarray(s.pop("latencies_ns"), dtype=float) / 1e6
+    keys = ("expected", "in_time", "late", "missing", "overruns", "max_send_gap_ns", "max_command_gap_ns")
+    pct = np.percentile(lat, [50, 99, 100]).round(3).tolist() if lat.size else []
+    return (f"emulator {s['session']} {s['quality']} {s['error']!r} {({k: s[k] for k in keys})} "
+            f"latency p50/p99/max {pct} ms, link {s['link']}; client {client.stats.counters()}")
+
+
 def r_state(client: FriClient) -> str:
     st = client.state
     return (f"{SessionState(st.session_state).name} q_ipo={st.q_ipo} q={st.q_measured} "
@@ -95,6 +105,7 @@ def rig(emulator: EmulatorProcess, model: LbrModel, controllers=(), period_s: fl
 
     thread = threading.Thread(target=loop, daemon=True)
     thread.start()
+    client.wait_ready()
     main_thread = realtime_thread(RT_PRIORITY - 1 if RT_PRIORITY > 1 else 0)
     main_thread.__enter__()
     try:
@@ -125,6 +136,35 @@ def rig(emulator: EmulatorProcess, model: LbrModel, controllers=(), period_s: fl
         emulator.acknowledge_safety()
         sys.setswitchinterval(switch)
         main_thread.__exit__(None, None, None)
+
+
+def test_the_session_opens_only_once_the_loop_answers(emulator: EmulatorProcess) -> None:
+    """run() starts with a full collection, ~100 ms in a heap like the test suite's. A session opened
+    meanwhile began with that many unanswered messages in the controller's quality window, and a
+    little packet loss after it ended the overlay (the full suite's flake). wait_ready() is the fix."""
+    heap = [[i] for i in range(1_000_000)]  # what the collection at the loop's start walks through
+    client = FriClient(port=0, controller_host="127.0.0.1", controllers=[HoldController()]).open()
+    stop = threading.Event()
+
+    def late_loop() -> None:  # the caller's fri_start would win the race to the controller
+        time.sleep(0.02)
+        client.run(stop)
+
+    thread = threading.Thread(target=late_loop, daemon=True)
+    thread.start()
+    try:
+        client.wait_ready()
+        emulator.stats(reset=True)
+        with SunriseChannel(*emulator.sunrise_address) as channel:
+            channel.fri_start("127.0.0.1", client.port, PERIOD_S, timeout_s=5.0)
+            stats = emulator.stats()
+            channel.fri_stop()
+        assert stats["missing"] + stats["late"] <= 2, link_report(emulator, client)
+        assert len(heap) == 1_000_000
+    finally:
+        stop.set()
+        thread.join(timeout=2.0)
+        client.close()
 
 
 @pytest.mark.parametrize("period_s", sorted({PERIOD_S, 0.005}))
@@ -178,9 +218,9 @@ def test_two_percent_packet_loss_never_jumps_above_the_step_limit(emulator: Emul
         start = r.client.state.q_measured.copy()
         target = start + np.radians([15.0, 8.0, -10.0, 8.0, 12.0, -8.0, 20.0])
         ticket = trajectory.request(target)
-        assert ticket.wait(10.0) and ticket.ok, ticket.reason
+        assert ticket.wait(10.0) and ticket.ok, f"{ticket.reason}; {link_report(emulator, r.client)}"
         back = trajectory.request(start)
-        assert back.wait(10.0) and back.ok, back.reason
+        assert back.wait(10.0) and back.ok, f"{back.reason}; {link_report(emulator, r.client)}"
         assert r.client.state.session_state == SessionState.COMMANDING_ACTIVE
         lost = r.client.stats.lost_packets
         log = emulator.commands()

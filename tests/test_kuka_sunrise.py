@@ -3,12 +3,20 @@ reconnects; and the emulated arm's PTP and impedance settings behind them."""
 
 from __future__ import annotations
 
+import socket
+import threading
 import time
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
+from spinemotion.drivers.kuka.protocol import (
+    CommandEncoder,
+    MonitoringDecoder,
+    MonitoringSample,
+    SessionState,
+)
 from spinemotion.drivers.kuka.sunrise import SunriseChannel
 from spinemotion.errors import (
     CommandRejected,
@@ -117,3 +125,38 @@ def test_unreachable_application_is_a_clear_error() -> None:
     server.controller.close()
     with pytest.raises(DeviceUnavailableError, match=f"127.0.0.1:{port} not reachable"):
         SunriseChannel("127.0.0.1", port, connect_timeout_s=0.5).connect()
+
+
+def test_fri_start_fails_at_once_when_the_controller_aborts_the_overlay(
+        robot: tuple[FriControllerEmulator, SunriseServer], channel: SunriseChannel) -> None:
+    """A client that answers while monitoring and goes silent once the overlay starts: the quality drops,
+    the controller aborts the overlay, and fri_start says so well before its timeout, session closed."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.05)
+    done = threading.Event()
+
+    def answer_until_commanding() -> None:
+        decoder, encoder, sample = MonitoringDecoder(7), CommandEncoder(7), MonitoringSample.for_joints(7)
+        while not done.is_set():
+            try:
+                data, addr = sock.recvfrom(2048)
+            except TimeoutError:
+                continue
+            decoder.decode(data, sample)
+            if sample.session_state in (SessionState.MONITORING_WAIT, SessionState.MONITORING_READY):
+                sock.sendto(encoder.encode(sample.sequence, sample.sequence, sample.q_ipo, None, None), addr)
+
+    thread = threading.Thread(target=answer_until_commanding, daemon=True)
+    thread.start()
+    try:
+        started = time.monotonic()
+        aborted = r"overlay aborted before COMMANDING_ACTIVE .*quality dropped"
+        with pytest.raises(CommandRejected, match=aborted):
+            channel.fri_start("127.0.0.1", sock.getsockname()[1], 0.005, timeout_s=5.0)
+        assert time.monotonic() - started < 3.0
+        assert channel.status().fri == "IDLE"
+    finally:
+        done.set()
+        thread.join()
+        sock.close()

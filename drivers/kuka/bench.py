@@ -59,6 +59,7 @@ def _client_main(conn: Any, sunrise: tuple[str, int], period_s: float, priority:
 
     thread = threading.Thread(target=loop, name="fri-loop", daemon=True)
     thread.start()
+    client.wait_ready()
     error = ""
     with SunriseChannel(*sunrise) as channel:
         try:
@@ -188,6 +189,7 @@ def run_force_eval(force_n: float = 10.0, settle_s: float = 1.5, window_s: float
 
         thread = threading.Thread(target=loop, name="fri-loop", daemon=True)
         thread.start()
+        client.wait_ready()
         try:
             with SunriseChannel(*emulator.sunrise_address) as channel:
                 channel.fri_start("127.0.0.1", client.port, period_ms * 1e-3, timeout_s=20.0)

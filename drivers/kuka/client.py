@@ -126,6 +126,7 @@ class FriClient:
         self._silent_counted = False
         self._period_s = 0.0
         self._changed = False
+        self.ready = threading.Event()  # set once run() answers: GC collected and frozen before it
 
     # -- life cycle ----------------------------------------------------------------------------
 
@@ -153,6 +154,13 @@ class FriClient:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def wait_ready(self, timeout_s: float = 10.0) -> None:
+        """Blocks until run() answers. Open the FRI session only after this: run() starts with a full
+        collection (over 100 ms in a large heap), and a session opened meanwhile starts with that
+        many unanswered messages in the controller's quality window."""
+        if not self.ready.wait(timeout_s):
+            raise DeviceUnavailableError(f"FRI client loop not answering within {timeout_s} s of its start")
 
     @property
     def active(self) -> bool:
@@ -189,6 +197,7 @@ class FriClient:
         end = time.monotonic() + duration_s if duration_s is not None else None
         start_cycles = self.stats.cycles
         with gc_paused():
+            self.ready.set()
             while not stop.is_set():
                 if end is not None and time.monotonic() >= end:
                     return

@@ -102,6 +102,7 @@ class RobotNode:
         self.client, self.fault = client, None
         self.thread = threading.Thread(target=self._loop, args=(client, stop), name="fri-loop", daemon=True)
         self.thread.start()
+        client.wait_ready()
 
     def restart_loop(self, stop: threading.Event) -> None:
         """After an FRI fault: a fresh client on the same port (the old loop has ended)."""
@@ -142,10 +143,14 @@ class RobotNode:
         return self.sunrise
 
     def open_session(self, stop: threading.Event, wait_s: float = 30.0) -> None:
-        """Asks the robot application for the FRI session, retrying while it is not reachable yet."""
+        """Asks the robot application for the FRI session, retrying until `wait_s` while the
+        application is not reachable yet or refuses (an overlay aborted by a burst of late answers
+        while the rig starts up): nothing moves before commanding, so a retry is safe."""
         rc = self.config.robot
         deadline = time.monotonic() + wait_s
+        attempt = 0
         while not stop.is_set():
+            attempt += 1
             try:
                 channel = self._sunrise()
                 status = channel.status()
@@ -160,7 +165,11 @@ class RobotNode:
                 if time.monotonic() > deadline:
                     raise
                 log.info("robot: waiting for the Sunrise application (%s)", err)
-                stop.wait(0.5)
+            except CommandRejected as err:
+                if time.monotonic() > deadline or self.fault is not None:
+                    raise
+                log.warning("robot: FRI session attempt %d refused, retrying: %s", attempt, err)
+            stop.wait(0.5)
 
     def close(self) -> None:
         self._stop_requested = True  # the session ends because the node stops: not a trip

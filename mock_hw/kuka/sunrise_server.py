@@ -167,11 +167,18 @@ class SunriseServer(socketserver.ThreadingTCPServer):
             raise CommandRejected("fri_start", f"FRI quality not GOOD within {timeout_s} s "
                                   f"(session {state}); is the client answering on that port?")
         c.start_overlay(control, command)
-        if not c.wait_for({SessionState.COMMANDING_ACTIVE}, timeout_s):
+        # ends at COMMANDING_ACTIVE, or at once when the controller aborts the overlay (quality, limits)
+        ended = {SessionState.COMMANDING_ACTIVE, SessionState.MONITORING_READY, SessionState.MONITORING_WAIT}
+        if not c.wait_for(ended, timeout_s):
             state = c.session_state.name
-            c.stop_overlay()
+            c.close_session()
             raise CommandRejected("fri_start", "overlay did not become COMMANDING_ACTIVE within "
                                   f"{timeout_s} s (session {state}); the client must mirror the IPO")
+        if c.session_state != SessionState.COMMANDING_ACTIVE:
+            state, error = c.session_state.name, c.last_error or "no reason given"
+            c.close_session()
+            raise CommandRejected("fri_start", f"overlay aborted before COMMANDING_ACTIVE (session {state}): "
+                                  f"{error}")
         return {"fri": c.session_state.name}
 
     def _do_fri_stop(self, line: Line) -> dict[str, object]:

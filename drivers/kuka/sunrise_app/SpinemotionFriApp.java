@@ -255,8 +255,11 @@ public class SpinemotionFriApp extends RoboticsAPIApplication {
             if (friSession.getFRIChannelInformation().getFRISessionState() == FRISessionState.COMMANDING_ACTIVE) {
                 return " fri=COMMANDING_ACTIVE";
             }
-            if (overlayMotion.isFinished()) {
-                break;
+            if (overlayMotion.isFinished()) {  // the controller aborted the overlay (quality, limits)
+                String state = sessionState();
+                String error = overlayMotion.hasError() ? overlayMotion.getErrorMessage() : "no reason given";
+                closeFri();
+                throw new Rejected("overlay aborted before COMMANDING_ACTIVE (session " + state + "): " + error);
             }
             sleep(5);
         }
