@@ -22,11 +22,28 @@ def _median_mm(errors: dict[str, np.ndarray]) -> float:
     return float(np.median(np.concatenate(list(errors.values()))) * 1e3)
 
 
+def import_open3d():
+    """Open3D, whose wheel links libusb-1.0.so.0: machines without it (this project's CI image) get
+    the copy of the libusb-package wheel, loaded first so that the dynamic linker finds it by name."""
+    try:
+        import open3d
+    except ImportError as err:
+        if "libusb" not in str(err):
+            raise
+        import ctypes
+
+        import libusb_package
+
+        ctypes.CDLL(str(libusb_package.get_library_path()), mode=ctypes.RTLD_GLOBAL)
+        import open3d
+    return open3d
+
+
 def open3d_icp(
     model, cloud, start: dict[str, np.ndarray], max_distance: float, iterations: int = 50
 ) -> tuple[dict[str, np.ndarray], float]:
     """Per-vertebra point-to-point ICP with Open3D from `start`; (poses, seconds)."""
-    import open3d as o3d
+    o3d = import_open3d()
 
     by_level = split_by_level(cloud, model.levels)
     poses = {model.fixed: model.T_C_L0[model.fixed].copy()}

@@ -163,14 +163,19 @@ def constrained_icp(
     u: np.ndarray,
     v: np.ndarray,
     params: IcpParams,
+    T_trust: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict]:
-    """Registers one vertebra (pose T_C_L) to its cloud points; returns the pose and a report."""
+    """Registers one vertebra (pose T_C_L) to its cloud points; returns the pose and a report.
+
+    The trust region lies around `T_trust` (default: the start), so a run continued from an
+    earlier fit keeps that fit's bound."""
     T = np.array(T_start, dtype=float)
+    T_trust = T if T_trust is None else np.asarray(T_trust, dtype=float)
     report = {"iterations": 0, "converged": False, "inliers": 0, "points": len(points_C)}
     if len(points_C) < params.min_points:
         report["skipped"] = f"{len(points_C)} points < min_points {params.min_points}"
         return T, report
-    centre_start = T_start[:3, 3].copy()
+    centre_start = T_trust[:3, 3].copy()
     for iteration in range(1, params.max_iterations + 1):
         dist, model_pts, normals = target.match(points_C, T, params.max_distance)
         near = dist < params.max_distance
@@ -193,7 +198,7 @@ def constrained_icp(
         )
         R, t = constrain_step(rotvec, t, u, v, params)
         step = make_T(t=centre + t) @ make_T(R) @ make_T(t=-centre)
-        T = clip_to_trust_region(step @ T, T_start, centre_start, params)
+        T = clip_to_trust_region(step @ T, T_trust, centre_start, params)
         report.update(iterations=iteration, inliers=int((weights > 0).sum()))
         if (
             np.linalg.norm(Rotation.from_matrix(R).as_rotvec()) < params.tol_rotation

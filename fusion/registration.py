@@ -56,6 +56,9 @@ class ChainCorrectionParams(BaseModel):
     icp: IcpParams = Field(default_factory=_chain_icp)
     start_offsets: list[float] = Field(default_factory=lambda: [3e-3 * k for k in range(-5, 6)], min_length=1)
     score_distance: float = Field(5e-3, gt=0)  # cap of the mean distance that picks the best start
+    # each start runs on this many of the points (to convergence; ranked on all of them), and the
+    # winner is refined on all: half the chain's cost at the ~1800 points of a sweep's bottom vertebra
+    start_points: int = Field(900, ge=30)
 
 
 class CoarseParams(BaseModel):
@@ -225,18 +228,21 @@ def chain_error(
     for a rotation up to the trust bound instead.
     """
     best, report = None, {}
+    subset = _subsample(points, params.start_points, np.random.default_rng(0))
     for offset in sorted(params.start_offsets, key=abs):  # the neutral start first: it wins ties
-        T_fit, report = constrained_icp(target, points, _shifted(T_C_L, axis, offset), axis, axis, params.icp)
-        E = T_fit @ inv(T_C_L)
-        if "skipped" in report or np.linalg.norm(E[:3, 3]) > params.icp.trust_translation:
+        T_start = _shifted(T_C_L, axis, offset)
+        T_fit, report = constrained_icp(target, subset, T_start, axis, axis, params.icp)
+        if "skipped" in report or np.linalg.norm((T_fit @ inv(T_C_L))[:3, 3]) > params.icp.trust_translation:
             continue
         cost = _fit_cost(target, points, T_fit, params.score_distance)
         if best is None or cost < best[0]:
-            best = (cost, offset, E, report)
+            best = (cost, offset, T_fit, T_start)
     if best is None:  # too few points or correspondences from every start: nothing to correct by
         return np.eye(4), report
-    cost, offset, E, report = best
-    return E, {**report, "start_offset_mm": offset * 1e3, "fit_cost_mm": cost * 1e3}
+    cost, offset, T_fit, T_start = best
+    if len(subset) < len(points):  # the winner on all points, within its start's trust region
+        T_fit, report = constrained_icp(target, points, T_fit, axis, axis, params.icp, T_trust=T_start)
+    return T_fit @ inv(T_C_L), {**report, "start_offset_mm": offset * 1e3, "fit_cost_mm": cost * 1e3}
 
 
 def _shifted(T: np.ndarray, axis: np.ndarray, offset: float) -> np.ndarray:
@@ -313,6 +319,9 @@ def _subsample(points: np.ndarray, count: int, rng: np.random.Generator) -> np.n
     return points[rng.choice(len(points), count, replace=False)] if len(points) > count else points
 
 
+SEARCH_BOUND = 10e-3  # m, see _CoarseProblem.match
+
+
 @dataclass
 class _CoarseProblem:
     """The coarse alignment's points and how each finds its vertebra (fixed owners, or the nearest)."""
@@ -324,8 +333,18 @@ class _CoarseProblem:
     owner: np.ndarray | None  # index into levels per point; None: the nearest posed vertebra
 
     def match(self, poses: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(distance, nearest sample, its normal, owner index) of every point at these poses."""
-        found = [self.targets[lv].match(self.points, poses[lv]) for lv in self.levels]
+        """(distance, nearest sample, its normal, owner index) of every point at these poses.
+
+        Each vertebra is searched only within SEARCH_BOUND (the KD-tree prunes the rest, most of the
+        cost for the far vertebrae); points with no vertebra that near are searched again unbounded,
+        so the result is the same as an unbounded search.
+        """
+        found = [self.targets[lv].match(self.points, poses[lv], SEARCH_BOUND) for lv in self.levels]
+        far = np.flatnonzero(np.all(np.isinf(np.stack([f[0] for f in found], axis=1)), axis=1))
+        if len(far):
+            for f, lv in zip(found, self.levels, strict=True):
+                for out, value in zip(f, self.targets[lv].match(self.points[far], poses[lv]), strict=True):
+                    out[far] = value
         if self.owner is None:
             owner = np.argmin(np.stack([f[0] for f in found], axis=1), axis=1)
         else:

@@ -197,3 +197,19 @@ def test_chain_correction_finds_a_large_shift_along_the_spine_through_outliers()
     # measured: 0.58 mm (a quarter of the points are off the bone) vs 2.32 mm
     assert median_off_bone_mm(ChainCorrectionParams()) < 0.8
     assert median_off_bone_mm(ChainCorrectionParams(start_offsets=[0.0])) > 1.5
+
+
+def test_open3d_baseline_of_the_bench_imports_and_aligns() -> None:
+    """`bench registration` compares against Open3D's ICP; its wheel needs libusb, which the dev
+    extra brings (import_open3d loads it where the machine lacks it)."""
+    from spinemotion.fusion.bench import import_open3d
+
+    o3d = import_open3d()
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.02, 0.02, (500, 3))
+    shift = np.array([1e-3, -2e-3, 0.5e-3])
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points + shift))
+    fit = o3d.pipelines.registration.registration_icp(
+        src, dst, 5e-3, np.eye(4), o3d.pipelines.registration.TransformationEstimationPointToPoint())
+    np.testing.assert_allclose(np.asarray(fit.transformation)[:3, 3], shift, atol=1e-4)
