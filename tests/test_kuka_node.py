@@ -4,6 +4,7 @@ are published."""
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Iterator
@@ -17,7 +18,9 @@ from spinemotion.config import NodeSpec, RigConfig
 from spinemotion.control.kinematics import FLANGE, LbrModel
 from spinemotion.drivers.kuka.node import _fill_pose
 from spinemotion.drivers.kuka.node import run as run_robot
+from spinemotion.mock_hw.kuka.controller import FriControllerEmulator
 from spinemotion.mock_hw.kuka.node import run as run_mock_kuka
+from spinemotion.mock_hw.kuka.sunrise_server import SunriseServer
 from spinemotion.msgs import (
     CommandReply,
     JointTarget,
@@ -127,3 +130,25 @@ def test_hold_and_stop(robot_rig) -> None:
     assert not reply.accepted and "not commanding" in reply.reason
     again = bus.call("robot", "reset", SimpleRequest(reason="test"), CommandReply, timeout_s=20.0)
     assert again.accepted and wait_for(lambda: states[-1].session_state == 4, 5.0)
+
+
+def test_a_refused_session_start_is_retried_within_the_start_up_window(rig_config: RigConfig, caplog) -> None:
+    """The robot application refuses fri_start for the first 1.5 s (an overlay aborted while the rig was
+    still starting up looks the same to the node): the node retries, says so, and then commands."""
+    rig_config.robot = rig_config.robot.model_copy(update={
+        "fri_port": free_port(), "sunrise_port": free_port(), "send_period_s": 0.005, "state_decimation": 2})
+    rig_config.nodes = [NodeSpec(name="robot")]
+    rc = rig_config.robot
+    states: list[RobotState] = []
+    with FriControllerEmulator(quality_time_constant_s=1.0) as emulator, \
+            SunriseServer(emulator, rc.controller_host, rc.sunrise_port) as server, \
+            Bus.from_config(rig_config, "test") as bus:
+        server.faults.errors["fri_start"] = "drives not ready"
+        clear = threading.Timer(1.5, server.faults.errors.clear)
+        clear.start()
+        bus.subscriber("robot/state", RobotState, states.append)
+        with caplog.at_level(logging.WARNING, logger="spinemotion.drivers.kuka.node"), \
+                node(run_robot, rig_config, "robot"):
+            assert wait_for(lambda: states and states[-1].session_state == 4, 20.0), "robot not commanding"
+        clear.join()
+    assert "refused, retrying: fri_start rejected: drives not ready" in caplog.text
