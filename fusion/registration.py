@@ -335,11 +335,12 @@ class _CoarseProblem:
     def match(self, poses: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(distance, nearest sample, its normal, owner index) of every point at these poses.
 
-        Each vertebra is searched only within SEARCH_BOUND (the KD-tree prunes the rest, most of the
-        cost for the far vertebrae); points with no vertebra that near are searched again unbounded,
-        so the result is the same as an unbounded search.
+        Matching to the nearest vertebra, each is searched only within SEARCH_BOUND (the KD-tree
+        prunes the rest, most of the cost for the far vertebrae); points with no vertebra that near
+        are searched again unbounded, so the result is the same as an unbounded search.
         """
-        found = [self.targets[lv].match(self.points, poses[lv], SEARCH_BOUND) for lv in self.levels]
+        bound = SEARCH_BOUND if self.owner is None else np.inf  # a fixed owner is searched in full
+        found = [self.targets[lv].match(self.points, poses[lv], bound) for lv in self.levels]
         far = np.flatnonzero(np.all(np.isinf(np.stack([f[0] for f in found], axis=1)), axis=1))
         if len(far):
             for f, lv in zip(found, self.levels, strict=True):
