@@ -341,17 +341,16 @@ class _CoarseProblem:
         """
         bound = SEARCH_BOUND if self.owner is None else np.inf  # a fixed owner is searched in full
         found = [self.targets[lv].match(self.points, poses[lv], bound) for lv in self.levels]
-        far = np.flatnonzero(np.all(np.isinf(np.stack([f[0] for f in found], axis=1)), axis=1))
+        dists = np.stack([f[0] for f in found], axis=1)
+        far = np.flatnonzero(np.all(np.isinf(dists), axis=1))
         if len(far):
-            for f, lv in zip(found, self.levels, strict=True):
+            for k, (f, lv) in enumerate(zip(found, self.levels, strict=True)):
                 for out, value in zip(f, self.targets[lv].match(self.points[far], poses[lv]), strict=True):
                     out[far] = value
-        if self.owner is None:
-            owner = np.argmin(np.stack([f[0] for f in found], axis=1), axis=1)
-        else:
-            owner = self.owner
+                dists[far, k] = f[0][far]
+        owner = np.argmin(dists, axis=1) if self.owner is None else self.owner
         rows = np.arange(len(self.points))
-        dist = np.stack([f[0] for f in found], axis=1)[rows, owner]
+        dist = dists[rows, owner]
         nearest = np.stack([f[1] for f in found], axis=1)[rows, owner]
         normals = np.stack([f[2] for f in found], axis=1)[rows, owner]
         return dist, nearest, normals, owner
