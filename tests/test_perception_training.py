@@ -118,6 +118,74 @@ def test_mirror_and_shift_augmentation_keep_the_flow_true():
             assert fit(b2[0], a2[0], f2[0] + np.float32(off)) < 0.85, (seed, off)
 
 
+def test_small_motion_pairs_are_frame_1_moved_under_2_px():
+    """With `small_motion=1` every pair is frame 1 and a copy moved by its (sub-1.5 px) label."""
+    import cv2
+
+    from spinemotion.perception.training.train_raft import augment
+
+    rng = np.random.default_rng(7)
+    tex = cv2.GaussianBlur(rng.standard_normal((96, 96)).astype(np.float32), (0, 0), 1.5)
+    tex = 128 + 40 * tex / tex.std()
+    other = np.full((1, 96, 96), 50.0, np.float32)  # frame 2 as recorded: replaced
+    flow = np.full((1, 96, 96, 2), 6.0, np.float32)
+    gx, gy = np.meshgrid(np.arange(96, dtype=np.float32), np.arange(96, dtype=np.float32))
+    inner = (slice(12, -12), slice(12, -12))
+    for seed in range(4):
+        a2, b2, f2 = augment(tex[None], other, flow, np.random.default_rng(seed), small_motion=1.0)
+        f = f2[0]
+        assert np.allclose(f, f[0, 0]) and np.abs(f[0, 0]).max() <= 1.5, seed
+        back = cv2.remap(b2[0], gx + f[..., 0], gy + f[..., 1], cv2.INTER_LINEAR)
+        assert np.corrcoef(back[inner].ravel(), a2[0][inner].ravel())[0, 1] > 0.95, seed
+
+
+def test_transposed_crops_keep_the_flow_true():
+    """Transposed pairs (rows and columns swapped) with dx and dy swapped still map frame 1 onto
+    frame 2, the loss weight follows the image, and a 2 px error on either axis fits clearly worse."""
+    import cv2
+
+    from spinemotion.perception.training.train_raft import transpose_some
+
+    rng = np.random.default_rng(5)
+    tex = cv2.GaussianBlur(rng.standard_normal((96, 96)).astype(np.float32), (0, 0), sigmaX=2.0, sigmaY=1.2)
+    tex = 128 + 40 * tex / tex.std()
+    b = cv2.warpAffine(tex, np.float32([[1, 0, 2.5], [0, 1, -1.0]]), (96, 96), borderMode=cv2.BORDER_REFLECT)
+    flow = np.broadcast_to(np.float32([2.5, -1.0]), (1, 96, 96, 2)).copy()
+    weight = np.ones((1, 96, 96), np.float32)
+    weight[0, :10] = 5  # the top rows
+    a2, b2, f2, w2 = transpose_some(tex[None], b[None], flow, weight, rng, p=1.0)
+    assert np.allclose(f2[0], [-1.0, 2.5]) and np.all(w2[0][:, :10] == 5) and np.all(w2[0][:, 10:] == 1)
+    gx, gy = np.meshgrid(np.arange(96, dtype=np.float32), np.arange(96, dtype=np.float32))
+    inner = (slice(16, -16), slice(16, -16))
+
+    def fit(f: np.ndarray) -> float:
+        back = cv2.remap(b2[0], gx + f[..., 0], gy + f[..., 1], cv2.INTER_LINEAR)
+        return float(np.corrcoef(back[inner].ravel(), a2[0][inner].ravel())[0, 1])
+
+    assert fit(f2[0]) > 0.97
+    for off in ([2.0, 0.0], [0.0, 2.0]):
+        assert fit(f2[0] + np.float32(off)) < 0.85, off
+    same = transpose_some(tex[None], b[None], flow, weight, rng, p=0.0)
+    assert np.array_equal(same[2], flow)
+
+
+def test_row_smoothing_of_raft_input_keeps_columns_apart():
+    """`blur_y` smooths along depth only: a single bright pixel spreads over rows, not columns, and
+    a flat image stays flat at the borders (edge padding, no dark rim)."""
+    from spinemotion.perception.training.nets import RAFTSmall
+
+    net = RAFTSmall(blur_y=1.5)
+    dot = torch.zeros(1, 1, 32, 32)
+    dot[0, 0, 16, 16] = 255.0
+    x = net.prepare(dot) + 1  # [-1, 1] back to 0 away from the dot
+    assert torch.all(x[0, 0, :, 15] == 0) and torch.all(x[0, 0, :, 17] == 0)
+    column = x[0, 0, :, 16]
+    assert column[16] < 2.0 * 0.5 and column[14] > 0.05 and torch.isclose(column.sum(), torch.tensor(2.0))
+    flat = net.prepare(torch.full((1, 1, 32, 32), 100.0))
+    assert torch.allclose(flat, torch.full_like(flat, 2 * 100 / 255 - 1), atol=1e-6)
+    assert "column_kernel" not in net.state_dict()  # old checkpoints still load
+
+
 def test_pooled_raft_exports_its_padding_multiple(tmp_path):
     """pool_x = 2 needs widths that are multiples of 16: the ONNX says so and the runner pads to it."""
     from spinemotion.perception.flow.raft import RaftFlow

@@ -169,7 +169,13 @@ class RAFTSmall(nn.Module):
     `pool_x` averages that many columns before the encoders. B-mode pixels are anisotropic (about
     0.15 mm per column, 0.27 mm per row, and the lateral point-spread is 4+ columns wide), so
     pooling 2 columns gives near-square pixels, as RAFT's natural-image design assumes, loses little
-    lateral detail and halves the cost; the flow is scaled back to full-resolution pixels."""
+    lateral detail and halves the cost; the flow is scaled back to full-resolution pixels.
+
+    `blur_y` (pixels, Gaussian sigma) smooths each column before the encoders. Why: simulated and
+    real B-mode speckle is about one row tall (row autocorrelation 0.25 at a 1-row lag, ~0 at 2,
+    against 0.44 at 3 columns), far finer than the 8-row feature cells, so an axial shift of a few
+    rows decorrelates the texture at every cell offset and the correlation cannot place it between
+    cells; the models trained without it learned lateral motion and never axial."""
 
     def __init__(
         self,
@@ -180,6 +186,7 @@ class RAFTSmall(nn.Module):
         radius: int = 3,
         iters: int = 5,
         pool_x: int = 1,
+        blur_y: float = 0.0,
     ) -> None:
         super().__init__()
         self.hidden, self.context, self.levels, self.radius, self.iters = (
@@ -190,16 +197,29 @@ class RAFTSmall(nn.Module):
             iters,
         )
         self.pool_x = int(pool_x)
+        self.blur_y = float(blur_y)
+        if self.blur_y > 0:
+            half = max(1, round(3 * self.blur_y))
+            taps = torch.exp(-0.5 * (torch.arange(-half, half + 1.0) / self.blur_y) ** 2)
+            self.register_buffer("column_kernel", (taps / taps.sum()).view(1, 1, -1, 1), persistent=False)
         self.fnet = Encoder(feat)
         self.cnet = Encoder(hidden + context)
         self.update = UpdateBlock(levels * (2 * radius + 1) ** 2, hidden, context)
 
+    def prepare(self, image: torch.Tensor) -> torch.Tensor:
+        """[0, 255] grey → the encoders' input: scaled to [-1, 1], columns pooled, rows smoothed."""
+        x = 2 * (image / 255.0) - 1
+        if self.pool_x > 1:
+            x = F.avg_pool2d(x, (1, self.pool_x))
+        if self.blur_y > 0:
+            half = self.column_kernel.shape[2] // 2
+            x = F.conv2d(F.pad(x, (0, 0, half, half), mode="replicate"), self.column_kernel)
+        return x
+
     def forward(
         self, image1: torch.Tensor, image2: torch.Tensor, iters: int | None = None, last_only: bool = False
     ) -> list[torch.Tensor]:
-        x1, x2 = 2 * (image1 / 255.0) - 1, 2 * (image2 / 255.0) - 1
-        if self.pool_x > 1:
-            x1, x2 = (F.avg_pool2d(x, (1, self.pool_x)) for x in (x1, x2))
+        x1, x2 = self.prepare(image1), self.prepare(image2)
         b = x1.shape[0]
         fmaps = self.fnet(torch.cat([x1, x2], 0))
         corr = CorrPyramid(fmaps[:b], fmaps[b:], self.levels, self.radius)

@@ -4,11 +4,13 @@
 
 Data: runs/perception-data/flow-{train,val}.npz (bend steps and probe slides, the true flow from
 the phantom's tissue model). Augmentation on top: lateral mirror, a random extra translation of the
-second frame (added to the flow exactly), gain changes between the frames and extra decorrelating
-noise. Loss: RAFT's sequence loss (gamma 0.8) on the end-point error, weighted 5x near bone, where the
-tracker reads the flow. Validation also runs on a translated copy of the val pairs (axial motion), and
-the checkpoint with the best median-flow error near bone over both is exported; every validated
-checkpoint is kept beside the data. `--init W --max-steps 0` only exports W (e.g. `--export-iters 3`).
+second frame (added to the flow exactly), gain changes between the frames, extra decorrelating
+noise and, with `--transpose`, rows and columns swapped in a share of the crops (no model trained
+without it ever learned axial motion; see `transpose_some`). Loss: RAFT's sequence loss (gamma 0.8)
+on the end-point error, weighted 5x near bone, where the tracker reads the flow. Validation also
+runs on a translated copy of the val pairs (axial motion), and the checkpoint with the best
+median-flow error near bone over both is exported; every validated checkpoint is kept beside the
+data. `--init W --max-steps 0` only exports W (e.g. `--export-iters 3`).
 """
 
 from __future__ import annotations
@@ -81,30 +83,56 @@ def move_bone_region(b: np.ndarray, flow: np.ndarray, near: np.ndarray, rng: np.
     return moved, flow + at
 
 
+def translated(image: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """`image` moved by t = (dx, dy) pixels (bilinear, reflected border)."""
+    m = np.float32([[1, 0, t[0]], [0, 1, t[1]]])
+    return cv2.warpAffine(image, m, image.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
 def augment(
-    a: np.ndarray, b: np.ndarray, flow: np.ndarray, rng: np.random.Generator, near: np.ndarray | None = None
+    a: np.ndarray,
+    b: np.ndarray,
+    flow: np.ndarray,
+    rng: np.random.Generator,
+    near: np.ndarray | None = None,
+    small_motion: float = 0.0,
 ):
+    """`small_motion`: the share of pairs replaced by frame 1 and a copy moved by at most 1.5 px.
+    Why: the tracker adds up 30 Hz steps, many of them under a pixel, and models trained on the
+    recorded pairs alone (mostly 2-8 px) read such steps as nearly zero."""
     a, b, flow = a.astype(np.float32), b.astype(np.float32), flow.astype(np.float32).copy()
     for i in range(len(a)):
-        if near is not None and near[i].any() and rng.random() < 0.7:
+        small = small_motion > 0 and rng.random() < small_motion  # no draw at 0: old recipes replay
+        if small:
+            t = rng.uniform(-1.5, 1.5, 2)
+            b[i], flow[i] = translated(a[i], t), t.astype(np.float32)
+        elif near is not None and near[i].any() and rng.random() < 0.7:
             b[i], flow[i] = move_bone_region(b[i], flow[i], near[i], rng)
         if rng.random() < 0.5:
             a[i], b[i] = a[i][:, ::-1], b[i][:, ::-1]
             flow[i] = flow[i][:, ::-1]
             flow[i, ..., 0] *= -1
-        if rng.random() < 0.6:  # the probe slides a little more: shift frame 2, the flow follows
+        if not small and rng.random() < 0.6:  # the probe slides a little more: frame 2 and the flow follow
             t = rng.uniform(-4, 4, 2)  # lateral slide and axial press, both up to 4 px
-            b[i] = cv2.warpAffine(
-                b[i],
-                np.float32([[1, 0, t[0]], [0, 1, t[1]]]),
-                b[i].shape[::-1],
-                flags=cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_REFLECT,
-            )
+            b[i] = translated(b[i], t)
             flow[i] += t.astype(np.float32)
         b[i] = b[i] + rng.uniform(-12, 12)  # gain change
         b[i] += rng.normal(0, 1, b[i].shape).astype(np.float32) * rng.uniform(0, 10)  # decorrelation
     return np.clip(a, 0, 255), np.clip(b, 0, 255), flow
+
+
+def transpose_some(a, b, flow, weight, rng: np.random.Generator, p: float):
+    """Swaps rows and columns of a fraction `p` of the (square) crops, flow components swapped to
+    match. Why: B-mode texture is anisotropic (speckle about 4 columns wide and 1 row tall), and
+    every model trained without this learned lateral motion and never axial; transposed pairs make
+    each flow axis meet both textures."""
+    if p <= 0:
+        return a, b, flow, weight
+    a, b, flow, weight = a.copy(), b.copy(), flow.copy(), weight.copy()
+    for i in np.flatnonzero(rng.random(len(a)) < p):
+        a[i], b[i], weight[i] = a[i].T, b[i].T, weight[i].T
+        flow[i] = flow[i].transpose(1, 0, 2)[..., ::-1]
+    return a, b, flow, weight
 
 
 def sequence_loss(preds: list[torch.Tensor], flow: torch.Tensor, weight: torch.Tensor, gamma: float = 0.8):
@@ -121,9 +149,7 @@ def feature_match_loss(model: RAFTSmall, a: torch.Tensor, b: torch.Tensor, flow:
     window should be the true motion in cells. Why: from scratch the update block's random response
     to the correlation passes the encoder almost no gradient, and runs without this sat at the
     zero-flow loss for 600+ steps (a known RAFT plateau; an auxiliary cost-volume loss breaks it)."""
-    x1, x2 = 2 * (a / 255.0) - 1, 2 * (b / 255.0) - 1
-    if model.pool_x > 1:
-        x1, x2 = (F.avg_pool2d(x, (1, model.pool_x)) for x in (x1, x2))
+    x1, x2 = model.prepare(a), model.prepare(b)
     n = a.shape[0]
     f = model.fnet(torch.cat([x1, x2], 0))
     _, _, h, w = f.shape
@@ -147,13 +173,8 @@ def shifted_copy(data: dict[str, np.ndarray], seed: int = 1, max_px: float = 3.0
     out["flow"] = data["flow"].astype(np.float32)
     for i in range(len(out["image1"])):
         t = rng.uniform(-max_px, max_px, 2)
-        m = np.float32([[1, 0, t[0]], [0, 1, t[1]]])
-        img = data["image1"][i].astype(np.float32)
-        out["image1"][i] = np.clip(
-            cv2.warpAffine(img, m, img.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT),
-            0,
-            255,
-        ).astype(np.uint8)
+        moved = translated(data["image1"][i].astype(np.float32), t)
+        out["image1"][i] = np.clip(moved, 0, 255).astype(np.uint8)
         out["flow"][i] += t.astype(np.float32)
     return out
 
@@ -206,6 +227,9 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=4)
     parser.add_argument("--export-iters", type=int, default=None, help="ONNX iterations (default --iters)")
     parser.add_argument("--pool-x", type=int, default=2, help="columns averaged before the encoders")
+    parser.add_argument("--blur-y", type=float, default=0.0, help="row smoothing sigma, px (see RAFTSmall)")
+    parser.add_argument("--small-motion", type=float, default=0.0, help="share of sub-1.5 px pairs")
+    parser.add_argument("--transpose", type=float, default=0.0, help="fraction of crops transposed")
     parser.add_argument("--crop", type=int, default=CROP, help="training crop size (a multiple of 16)")
     parser.add_argument("--feature-loss", type=float, default=1.0, help="weight of feature_match_loss")
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -219,7 +243,7 @@ def main() -> None:
     val = dict(np.load(args.data / "flow-val.npz"))
     val_shifted = shifted_copy(val)
     weights = bone_weight(train["labels0"])
-    model = RAFTSmall(iters=args.iters, pool_x=args.pool_x)
+    model = RAFTSmall(iters=args.iters, pool_x=args.pool_x, blur_y=args.blur_y)
     if args.init is not None:
         print({"init": str(args.init), "tensors": load_init(model, args.init, prefix="net.")}, flush=True)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-5)
@@ -234,7 +258,8 @@ def main() -> None:
         a, b, flow, w = crop_near_bone(
             train["image0"][idx], train["image1"][idx], train["flow"][idx], weights[idx], rng, args.crop
         )
-        a, b, flow = augment(a, b, flow, rng, near=w > 1)
+        a, b, flow = augment(a, b, flow, rng, near=w > 1, small_motion=args.small_motion)
+        a, b, flow, w = transpose_some(a, b, flow, w, rng, args.transpose)
         frac = min(budget.elapsed_s / (60.0 * args.minutes), 1.0)
         for group in opt.param_groups:  # short warm-up, then cosine decay over the time budget
             group["lr"] = args.lr * min(1.0, (step + 1) / 200) * 0.5 * (1 + np.cos(np.pi * frac))
