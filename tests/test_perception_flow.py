@@ -13,10 +13,11 @@ from spinemotion.perception.flow.raft import RaftFlow
 from spinemotion.perception.flow.tracker import region_of
 
 
-def speckle(rng: np.random.Generator, shape=(256, 256)) -> np.ndarray:
-    """Smooth-ish speckle texture in float (so it can be shifted by sub-pixel amounts)."""
+def speckle(rng: np.random.Generator, shape=(256, 256), sigma=(1.2, 1.2)) -> np.ndarray:
+    """Smooth-ish speckle texture in float (so it can be shifted by sub-pixel amounts); `sigma` is
+    the (lateral, axial) blur in pixels."""
     raw = rng.rayleigh(1.0, (shape[0] + 40, shape[1] + 40)).astype(np.float32)
-    return cv2.GaussianBlur(raw, (0, 0), 1.2) * 90
+    return cv2.GaussianBlur(raw, (0, 0), sigmaX=sigma[0], sigmaY=sigma[1]) * 90
 
 
 def shifted(texture: np.ndarray, dx: float, dy: float, shape=(256, 256)) -> np.ndarray:
@@ -26,33 +27,36 @@ def shifted(texture: np.ndarray, dx: float, dy: float, shape=(256, 256)) -> np.n
     return np.clip(moved[20 : 20 + shape[0], 20 : 20 + shape[1]], 0, 255).astype(np.uint8)
 
 
-SHIFTS = {"dis": (2.5, -1.0), "raft": (2.5, 0.0)}
+# RAFT sees B-mode-like speckle (wider than tall, as the simulator's: its rows decorrelate within
+# 1-2 px, its columns over ~4) and is held to 0.6 px: the committed RAFT-small carries a bias of up
+# to ~0.4 px on a pure translation (its model card); how well it tracks is `eval flow`'s job.
+CASES = {"dis": ((1.2, 1.2), 0.35), "raft": ((2.0, 0.8), 0.6)}
 
 
 @pytest.mark.parametrize("method", ["dis", "raft"])
 def test_flow_recovers_a_known_shift_of_any_frame_size(method):
     rng = np.random.default_rng(5)
     flow_est = get_flow(PerceptionConfig(), method)
-    dx, dy = SHIFTS[method]
+    sigma, tolerance = CASES[method]
     for shape in ((256, 256), (250, 190)):  # the second is padded to a multiple of 8 and cropped back
-        tex = speckle(rng, shape)
-        a, b = shifted(tex, 0, 0, shape), shifted(tex, dx, dy, shape)
-        flow = flow_est.flow(a, b)
-        assert flow.shape == (*shape, 2) and flow.dtype == np.float32
-        inner = flow[30:-30, 30:-30].reshape(-1, 2)
-        assert np.median(inner, axis=0) == pytest.approx([dx, dy], abs=0.35)
+        for dx, dy in ((2.5, -1.0), (0.0, 1.5)):
+            tex = speckle(rng, shape, sigma)
+            flow = flow_est.flow(shifted(tex, 0, 0, shape), shifted(tex, dx, dy, shape))
+            assert flow.shape == (*shape, 2) and flow.dtype == np.float32
+            inner = flow[30:-30, 30:-30].reshape(-1, 2)
+            assert np.median(inner, axis=0) == pytest.approx([dx, dy], abs=tolerance), (shape, dx, dy)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the committed RAFT-small does not follow axial (depth) motion; "
-    "see perception/models/raft/MODEL_CARD.md",
-)
-def test_raft_recovers_an_axial_shift():
+def test_raft_follows_axial_motion_both_ways():
+    """The first committed RAFT-small answered ~0 to any depth shift; this one must follow it to
+    0.35 px, with no more than its documented lateral bias."""
     rng = np.random.default_rng(6)
-    tex = speckle(rng)
-    flow = get_flow(PerceptionConfig(), "raft").flow(shifted(tex, 0, 0), shifted(tex, 0.0, -1.5))
-    assert np.median(flow[30:-30, 30:-30].reshape(-1, 2), axis=0) == pytest.approx([0.0, -1.5], abs=0.35)
+    tex = speckle(rng, sigma=CASES["raft"][0])
+    raft = get_flow(PerceptionConfig(), "raft")
+    for dy in (-3.0, -1.0, 2.0):
+        flow = raft.flow(shifted(tex, 0, 0), shifted(tex, 0.0, dy))
+        dx_est, dy_est = np.median(flow[30:-30, 30:-30].reshape(-1, 2), axis=0)
+        assert dy_est == pytest.approx(dy, abs=0.35) and abs(dx_est) < CASES["raft"][1], dy
 
 
 def test_flow_refuses_mismatched_frames():
