@@ -98,8 +98,8 @@ def augment(
     small_motion: float = 0.0,
 ):
     """`small_motion`: the share of pairs replaced by frame 1 and a copy moved by at most 1.5 px.
-    Why: the tracker adds up 30 Hz steps, many of them under a pixel, and models trained on the
-    recorded pairs alone (mostly 2-8 px) read such steps as nearly zero."""
+    Why: the tracker adds up 30 Hz steps, many of them under a pixel, so a small bias there adds up
+    over a bend; the recorded pairs and the other augmentations mostly move a few pixels."""
     a, b, flow = a.astype(np.float32), b.astype(np.float32), flow.astype(np.float32).copy()
     for i in range(len(a)):
         small = small_motion > 0 and rng.random() < small_motion  # no draw at 0: old recipes replay
