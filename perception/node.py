@@ -20,6 +20,7 @@ import threading
 import time
 from collections import deque
 
+import cv2
 import numpy as np
 
 from spinemotion.config import RigConfig
@@ -88,6 +89,7 @@ def motion_message(msg: UsFrame, result: FrameResult, level: str, method: str) -
 
 def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     apply_node_nice(config, name)  # the live path's deadline: args.nice in the rig config
+    cv2.setNumThreads(config.perception.threads)  # DIS's pool would spin beside the graph's other nodes
     pipeline = PerceptionPipeline(config.perception, chain_from_config(config.calibration))
     frames: Latest[UsFrame] = Latest()
     models: Latest[dict[str, np.ndarray]] = Latest()

@@ -209,7 +209,7 @@ class PerceptionConfig(Section):
     fill_holes: bool = True
     outlier_neighbours: int = Field(8, ge=1)   # statistical outlier removal: k nearest points
     outlier_std: float = Field(2.5, gt=0)      # drop points farther than mean + n std
-    threads: int = Field(1, ge=1, le=16)       # ONNX Runtime intra-op threads
+    threads: int = Field(1, ge=1, le=16)       # ONNX Runtime intra-op and OpenCV threads
     output_dir: Path = Path("runs/perception")  # compounded sweeps (PLY, NRRD) land here
     sweep_max_frames: int = Field(3000, ge=10)  # frames kept for one sweep (bounded memory)
 

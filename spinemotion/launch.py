@@ -22,6 +22,7 @@ from pathlib import Path
 
 from spinemotion.bus import Bus
 from spinemotion.config import NodeSpec, RigConfig, dump_config
+from spinemotion.errors import ConfigError
 from spinemotion.node import STACKS_SIGNAL
 from spinemotion.nodes import node_entry
 
@@ -29,6 +30,26 @@ log = logging.getLogger(__name__)
 
 GRACE_S = 5.0
 RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 5.0)
+# Native thread pools that size themselves to every core and busy-wait between jobs (OpenBLAS behind
+# numpy, OpenMP, OpenCV's parallel_for). A graph of a dozen processes on a few cores is already
+# parallel; a pool in each node only adds spinning threads that take cores from the deadline path
+# (perception's DIS spent half its wall time so on the 2-core mock rig). A node's `threads` arg
+# (default 1) sizes them; a variable already set in the launcher's environment wins.
+THREAD_POOL_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                         "OPENCV_FOR_THREADS_NUM")
+
+
+def node_environment(spec: NodeSpec, base: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment a node process starts with: `base` (os.environ) plus its thread-pool sizes."""
+    env = dict(os.environ if base is None else base)
+    try:
+        threads = str(max(1, int(spec.args.get("threads", 1))))
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"node {spec.name}: args.threads must be an integer: {err}") from err
+    for name in THREAD_POOL_VARIABLES:
+        env.setdefault(name, threads)
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
 
 
 @dataclass
@@ -47,7 +68,8 @@ class Launcher:
         self.config = config
         self.specs = [s for s in config.nodes if only is None or s.name in only]
         for spec in self.specs:
-            node_entry(spec.name)  # an unknown node fails here, before anything starts
+            node_entry(spec.name)  # an unknown node or a bad threads arg fails here, before anything starts
+            node_environment(spec)
         self._tmp: Path | None = None
         if config_path is None:  # nodes read the config from a file: write the one in memory
             fd, name = tempfile.mkstemp(suffix=".yaml", prefix="rig-")
@@ -68,7 +90,7 @@ class Launcher:
             stderr = open(self.log_dir / f"{spec.name}.log", "ab")  # noqa: SIM115  (the child owns it)
         log.info("starting %s", spec.name)
         return subprocess.Popen(cmd, start_new_session=True, stdout=stderr, stderr=stderr,
-                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                env=node_environment(spec))
 
     def start(self) -> None:
         for spec in self.specs:

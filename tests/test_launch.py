@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import yaml
 
@@ -33,6 +34,10 @@ def test_up_runs_the_graph_restarts_a_killed_node_and_stops_cleanly(rig_config, 
             bus.wait_for_nodes({"recorder", "launcher"}, timeout_s=30)
             first = health.get(timeout_s=10)
             assert first.node == "recorder" and first.status == "ok" and first.rss_bytes > 0
+            environ = dict(v.split("=", 1) for v in
+                           Path(f"/proc/{first.pid}/environ").read_text().split("\0") if "=" in v)
+            expected = os.environ.get("OPENCV_FOR_THREADS_NUM", "1")
+            assert environ["OPENCV_FOR_THREADS_NUM"] == expected  # from the launcher
 
             os.kill(first.pid, signal.SIGKILL)  # a node dies; the launcher brings it back
             deadline = time.monotonic() + 30
@@ -66,6 +71,25 @@ def test_up_refuses_an_unknown_node_before_starting_anything(tmp_path):
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert "unknown node 'no_such_node'" in result.stderr
+
+
+def test_node_processes_get_one_thread_per_native_pool_unless_told_otherwise():
+    from spinemotion.config import NodeSpec
+    from spinemotion.errors import ConfigError
+    from spinemotion.launch import THREAD_POOL_VARIABLES, node_environment
+
+    plain = node_environment(NodeSpec(name="fusion"), base={"PATH": "/bin"})
+    assert all(plain[name] == "1" for name in THREAD_POOL_VARIABLES) and plain["PATH"] == "/bin"
+    two = node_environment(NodeSpec(name="perception", args={"threads": 2}), base={})
+    assert two["OPENCV_FOR_THREADS_NUM"] == "2" and two["OPENBLAS_NUM_THREADS"] == "2"
+    user = node_environment(NodeSpec(name="fusion"), base={"OPENBLAS_NUM_THREADS": "4"})
+    assert user["OPENBLAS_NUM_THREADS"] == "4" and user["OMP_NUM_THREADS"] == "1"
+    try:
+        node_environment(NodeSpec(name="fusion", args={"threads": "many"}), base={})
+    except ConfigError as err:
+        assert "node fusion: args.threads" in str(err)
+    else:
+        raise AssertionError("a non-integer threads arg must be refused")
 
 
 STOP_BY_A_THREADS_SIGNAL = """
