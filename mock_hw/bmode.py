@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from spinemotion.geometry import inv, is_rigid, make_T, transform_points
@@ -165,6 +164,7 @@ class BModeSimulator:
         self.tissue_U = self._grid(self.tissue_lateral)
         tex_rng = np.random.default_rng(seed)
         self.texture = tex_rng.standard_normal((128, 128, 128)).astype(np.float32)
+        self._texture_wrapped = np.pad(self.texture, ((0, 1), (0, 1), (0, 1)), mode="wrap")
         # a generic rotation keeps the texture's period out of axis-aligned image planes
         self.R_tex = Rotation.from_rotvec(tex_rng.normal(0, 1, 3)).as_matrix() / p.scatterer_spacing_m
         self._kernels()
@@ -344,11 +344,7 @@ class BModeSimulator:
             at = transform_points(T_L_U, np.stack([self.lateral[cols], d_hit, 0 * d_hit], axis=1))
             normal_U = fld.gradient(at) @ T_L_U[:3, :3]  # rotate Lk normals into U
             cos_inc[cols] = np.clip(-normal_U[:, 1], 0.0, 1.0)
-            rough[cols] = np.abs(
-                ndimage.map_coordinates(
-                    self.texture, (at @ self.R_tex.T).T, order=1, mode="grid-wrap", prefilter=False
-                )
-            )
+            rough[cols] = np.abs(self._scatterers((at @ self.R_tex.T).T))
         first = np.where(np.isfinite(depth), np.ceil(np.nan_to_num(depth) / self.dy), H).astype(np.int64)
         return first, depth, level_of, cos_inc, rough
 
@@ -434,16 +430,19 @@ class BModeSimulator:
         bone = np.nan_to_num(hit_depth[full], nan=np.inf).astype(np.float32)[None, :]
         reflect = np.where(gel, np.float32(p.tissue_echo), np.float32(p.water_echo)) * lit
         reflect = reflect * np.where(depth >= bone, np.float32(p.bone_transmission), np.float32(1.0)) * gain
-        active = reflect.ravel() > 1e-6
-        scatter = np.zeros(reflect.size, dtype=np.float32)
+        active = reflect > 1e-6
+        scatter = np.zeros(reflect.shape, dtype=np.float32)
         if active.any():
-            # texture coordinates of the tissue's rest position: R_tex (T_P_U p_U + shift)
-            coords = _plane_to(self.R_tex @ T_P_U[:3, :3], self.R_tex @ T_P_U[:3, 3], self.tissue_U[active])
-            coords += self._tissue_shift(T_P_U, poses)[:, active]
-            scatter[active] = ndimage.map_coordinates(
-                self.texture, coords, order=1, mode="grid-wrap", prefilter=False
-            )
-        field_rf = scatter.reshape(reflect.shape) * (reflect * self.speckle_gain)
+            # texture coordinates of the tissue's rest position, R_tex (T_P_U p_U + shift), on the
+            # whole tissue grid: an outer sum is cheaper than gathering the active points first
+            A = (self.R_tex @ T_P_U[:3, :3]).astype(np.float32)
+            b = (self.R_tex @ T_P_U[:3, 3]).astype(np.float32)
+            x, y = self.tissue_lateral.astype(np.float32)[None, :], self.depths[:, None]
+            coords = self._tissue_shift(T_P_U, poses)
+            for k in range(3):
+                coords[k] += A[k, 0] * x + A[k, 1] * y + b[k]
+            scatter = np.where(active, self._scatterers(coords.reshape(3, -1)).reshape(active.shape), scatter)
+        field_rf = scatter * (reflect * self.speckle_gain)
         near, far = self.k_lat_tissue
         out = []
         for k_ax in (self.k_axial_cos, self.k_axial_sin):
@@ -455,25 +454,45 @@ class BModeSimulator:
             )
         return out[0], out[1]
 
+    def _scatterers(self, coords: np.ndarray) -> np.ndarray:
+        """The periodic scatterer texture, trilinear at (3, N) texture coordinates.
+
+        What `ndimage.map_coordinates(texture, coords, order=1, mode="grid-wrap")` gives (to 1e-6),
+        written out because scipy's generic spline loop took 4 ms of the frame's 15 for the 33k
+        tissue points; with the texture padded by one wrapped voxel, each of the 8 corners is one
+        `take` at a fixed offset from the cell's index (~5x faster).
+        """
+        n = self.texture.shape[0]  # a power of two: the wrap is a bit mask
+        stride_y = self._texture_wrapped.shape[2]
+        stride_x = self._texture_wrapped.shape[1] * stride_y
+        cell = np.floor(coords)
+        t = (coords - cell).astype(np.float32)
+        i = cell.astype(np.int64) & (n - 1)
+        base = i[0] * stride_x + i[1] * stride_y + i[2]
+        flat = self._texture_wrapped.ravel()
+        tx, ty, tz = t
+        lines = []
+        for offset in (0, stride_y, stride_x, stride_x + stride_y):  # 4 lines along z, blended in z
+            v = flat.take(base + offset)
+            v += (flat.take(base + offset + 1) - v) * tz
+            lines.append(v)
+        v0 = lines[0] + (lines[1] - lines[0]) * ty
+        v1 = lines[2] + (lines[3] - lines[2]) * ty
+        return v0 + (v1 - v0) * tx
+
     def _speckle_rms(self, rng: np.random.Generator) -> float:
         """RMS envelope of unit-reflectivity tissue, so that `tissue_echo` is the speckle's RMS amplitude."""
         H, Wt = self.probe.rows, len(self.tissue_lateral)
         R = Rotation.from_rotvec(rng.normal(0, 1, 3)).as_matrix()
         points = self.tissue_U @ R.T + rng.uniform(0, 0.05, 3)
-        field_rf = (
-            ndimage.map_coordinates(
-                self.texture, (points @ self.R_tex.T).T, order=1, mode="grid-wrap", prefilter=False
-            )
-            .reshape(H, Wt)
-            .astype(np.float32)
-        )
+        field_rf = self._scatterers((points @ self.R_tex.T).T).reshape(H, Wt).astype(np.float32)
         near = self.k_lat_tissue[0]
         i = cv2.sepFilter2D(field_rf, cv2.CV_32F, near, self.k_axial_cos, borderType=cv2.BORDER_REFLECT)
         q = cv2.sepFilter2D(field_rf, cv2.CV_32F, near, self.k_axial_sin, borderType=cv2.BORDER_REFLECT)
         return float(np.sqrt(np.mean(i * i + q * q)))
 
     def _tissue_shift(self, T_P_U, poses) -> np.ndarray:
-        """(3, N) rest minus current tissue position on the tissue grid, in texture units (coarse 9x9)."""
+        """(3, H, Wt) rest minus current tissue position on the tissue grid, in texture units (coarse 9x9)."""
         H, Wt = self.probe.rows, len(self.tissue_lateral)
         rr, cc = np.meshgrid(self.coarse_rows, self.coarse_cols, indexing="ij")
         coarse_U = np.stack([cc.ravel() * self.dx, rr.ravel() * self.dy, 0 * rr.ravel()], axis=1)
@@ -485,7 +504,7 @@ class BModeSimulator:
             (Wt, H),
             interpolation=cv2.INTER_LINEAR,
         )
-        return np.ascontiguousarray(shift.reshape(-1, 3).T)
+        return np.ascontiguousarray(np.moveaxis(shift, 2, 0))
 
     def _lateral(self, image: np.ndarray) -> np.ndarray:
         """Lateral PSF of the bone echoes (unit-sum kernels: a long flat echo keeps its amplitude)."""
