@@ -1,5 +1,6 @@
-# The mock rig: every device is its mock_hw emulator on loopback. These values are the defaults in
-# code (spinemotion/config.py); this file spells them out so a lab can copy and edit it.
+# The mock rig: every device is its mock_hw emulator on loopback. Most values are the defaults in
+# code (spinemotion/config.py); this file spells them out so a lab can copy and edit it. Where the
+# mock rig differs (it must run on a 2-core CI machine), the comment says so.
 # Units: metres, radians, newtons, seconds.
 rig: mock
 
@@ -56,6 +57,7 @@ ft:
   channel: can0
   host: 127.0.0.1
   port: 29536
+  rate_hz: 250                   # PDO event timer 4 ms: above the 200 Hz robot loop here, and CI shares 2 cores (a real rig: 1000)
 
 phantom:
   anatomy: procedural

@@ -119,6 +119,7 @@ class FtConfig(Section):
     node_id: int = Field(1, ge=1, le=127)
     counts_per_newton: float = 1000.0
     counts_per_newton_metre: float = 20000.0
+    rate_hz: float = Field(1000.0, gt=0, le=1000)  # sample rate: the sensor's PDO event timer, whole ms
 
     @field_validator("interface")
     @classmethod

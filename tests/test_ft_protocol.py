@@ -46,6 +46,17 @@ def test_sdo_tare_and_emcy_and_nmt():
     assert protocol.decode_sdo_reply(protocol.tare_reply(3, 0x06020000)[1]) == (False, 0x06020000)
     with pytest.raises(ProtocolError):
         protocol.decode_sdo_reply(bytes([0x60, 0x00, 0x10, 0x01, 0, 0, 0, 0]))
+    cob, data = protocol.event_timer_requests(3, 4)[1]
+    assert cob == 0x603 and data == bytes([0x2B, 0x01, 0x18, 0x05, 0x04, 0x00, 0, 0])
+    assert protocol.decode_sdo_download(data) == (0x1801, 5, 4)
+    assert protocol.decode_sdo_download(protocol.tare_request(3)[1]) == (0x2000, 1, 1)
+    assert protocol.decode_sdo_reply(protocol.sdo_reply(3, 0x1801, 5)[1], 0x1801, 5) == (True, 0)
+    with pytest.raises(ProtocolError, match="expected 0x1800/5"):
+        protocol.decode_sdo_reply(protocol.sdo_reply(3, 0x1801, 5)[1], 0x1800, 5)
+    with pytest.raises(ProtocolError, match="not an expedited download"):
+        protocol.decode_sdo_download(bytes([0x40, 0x00, 0x18, 0x05, 0, 0, 0, 0]))  # an upload
+    with pytest.raises(ProtocolError, match="does not fit"):
+        protocol.sdo_download(3, 0x1800, 5, 70000, 2)
     cob, data = protocol.emcy(3, 0x5000, 0x01)
     assert cob == 0x083 and protocol.decode_emcy(data) == (0x5000, 0x01)
     assert protocol.nmt(protocol.NmtCommand.START, 3) == (0x000, bytes([0x01, 0x03]))

@@ -5,6 +5,7 @@ Each injected fault must give the documented behaviour, never a crash or a silen
 from __future__ import annotations
 
 import contextlib
+import itertools
 import time
 import uuid
 
@@ -12,10 +13,11 @@ import can
 import numpy as np
 import pytest
 
+from spinemotion.drivers.ft import protocol
 from spinemotion.drivers.ft.can_sensor import CanBusOff, CanFtSensor
 from spinemotion.drivers.ft.opener import can_bus_factory
 from spinemotion.drivers.ft.protocol import Status
-from spinemotion.errors import ConfigError, DeviceTimeoutError, DeviceUnavailableError
+from spinemotion.errors import ConfigError, DeviceOperationError, DeviceTimeoutError, DeviceUnavailableError
 from spinemotion.geometry import from_rotvec, make_T
 from spinemotion.mock_hw.ft.emulator import FtFaults, FtSensorModel, PythonCanTransport, wrench_in_sensor
 from spinemotion.mock_hw.ft.socketcand import SocketcandServer
@@ -72,6 +74,43 @@ def test_socketcand_stream_at_1khz(sensor):
     stamps = np.array([s.stamp_ns for s in samples])
     assert np.all(np.diff(stamps) >= 0) and abs(stamps[-1] - time.time_ns()) < 200e6
     assert sensor.counters.missing == 0
+
+
+def test_configured_rate_sets_the_event_timer_and_the_stream_follows(server):
+    with CanFtSensor(can_bus_factory("socketcand", "can0", "127.0.0.1", server.port), node_id=5,
+                     counts_per_newton=CPN, counts_per_newton_metre=CPNM, rate_hz=250) as ft:
+        ft.read(0.5)
+        start = time.monotonic()
+        samples = read_n(ft, 100)
+        rate = len(samples) / (time.monotonic() - start)
+        assert server.model.rate_hz == 250.0
+        assert 180 < rate < 320, rate
+        counters = [s.counter for s in samples]
+        assert all((b - a) % 256 == 1 for a, b in itertools.pairwise(counters))
+        assert ft.counters.missing == 0  # the by-time gap check uses the same 4 ms period
+        ft.tare()  # other SDOs still answer once the period is set
+
+
+def test_unsupported_rates_and_a_sensor_without_the_event_timer_are_refused():
+    with pytest.raises(ConfigError, match="whole number of"):
+        CanFtSensor(lambda: can.Bus(interface="virtual", channel="unused"), rate_hz=300)
+    emulated = model()
+    cob, data = protocol.sdo_download(5, 0x1800, 5, 0, 2)
+    assert emulated.on_frame(cob, data) == [protocol.sdo_reply(5, 0x1800, 5, protocol.SDO_ABORT_VALUE_RANGE)]
+
+    class NoEventTimer(FtSensorModel):
+        def _sdo(self, data: bytes):
+            index, sub, _ = protocol.decode_sdo_download(data)
+            if index in protocol.EVENT_TIMER_INDICES:
+                return protocol.sdo_reply(self.node_id, index, sub, protocol.SDO_ABORT_NO_OBJECT)
+            return super()._sdo(data)
+
+    channel = f"ft-{uuid.uuid4().hex[:8]}"
+    older = NoEventTimer(lambda: (FORCE, TORQUE), node_id=5)
+    with PythonCanTransport(older, can.Bus(interface="virtual", channel=channel)):
+        with pytest.raises(DeviceOperationError, match=r"0x1800/5.*0x06020000"):
+            CanFtSensor(lambda: can.Bus(interface="virtual", channel=channel), node_id=5, rate_hz=500)
+        assert older.rate_hz == 1000.0 and not older.operational  # never started at a wrong rate
 
 
 def test_tare_zeroes_the_present_load(sensor):

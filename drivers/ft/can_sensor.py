@@ -6,12 +6,15 @@ Frames are decoded by `protocol.py`. Behaviour the node relies on (docs/devices.
 - a status with overload or gauge fault gives `valid=False` and counts as `invalid`;
 - a CAN error frame counts as `bus_errors`; bus-off raises CanBusOff and the next read reopens
   the bus (python-can Bus again, NMT start again);
-- no sample within the timeout raises DeviceTimeoutError; three in a row reopen the bus.
+- no sample within the timeout raises DeviceTimeoutError; three in a row reopen the bus;
+- a `rate_hz` other than the sensor's 1 kHz is written to its PDO event timers (SDO) on every open,
+  before NMT start; a refusal fails the open with the object and abort code.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -26,6 +29,7 @@ from spinemotion.errors import (
     DeviceTimeoutError,
     DeviceUnavailableError,
     ProtocolError,
+    SpinemotionError,
 )
 
 log = logging.getLogger(__name__)
@@ -57,7 +61,12 @@ class CanFtSensor(ForceTorqueSensor):
         self.node_id = node_id
         self.counts_per_newton = counts_per_newton
         self.counts_per_newton_metre = counts_per_newton_metre
+        period_ms = 1000.0 / rate_hz if rate_hz > 0 else math.inf
+        if not 1 <= round(period_ms) <= 1000 or abs(period_ms - round(period_ms)) > 1e-6:
+            raise ConfigError(f"ft.rate_hz {rate_hz}: the sensor's sample period is a whole number of "
+                              "milliseconds (1 to 1000): 1000, 500, 250, 200, 125, 100 ... Hz")
         self.rate_hz = rate_hz
+        self.period_ms = round(period_ms)
         self.latency_ns = int(latency_s * 1e9)
         self.last_emergency: tuple[int, int] | None = None
         self._bus_factory = bus_factory
@@ -78,6 +87,11 @@ class CanFtSensor(ForceTorqueSensor):
             self._bus = self._bus_factory()
         except (can.CanError, OSError, TimeoutError) as err:
             raise DeviceUnavailableError(f"F/T sensor: cannot open the CAN bus: {err}") from err
+        try:
+            self._set_sample_period()  # before NMT start: PDOs are configured pre-operational
+        except SpinemotionError:
+            self._close()
+            raise
         self._send(*protocol.nmt(protocol.NmtCommand.START, self.node_id))
 
     def _reopen(self) -> None:
@@ -211,15 +225,28 @@ class CanFtSensor(ForceTorqueSensor):
     def tare(self, timeout_s: float = 0.5) -> None:
         """Bias: SDO write 1 to 0x2000/1; DeviceTimeoutError if unanswered, DeviceOperationError
         on an SDO abort. Samples arriving meanwhile are kept for `read()`."""
+        self._sdo_write(protocol.tare_request(self.node_id), "tare", timeout_s)
+
+    def _set_sample_period(self, timeout_s: float = 0.5) -> None:
+        """The PDOs' event timer to 1 / rate_hz (the sensor boots at 1 ms: nothing to write then)."""
+        if self.period_ms == 1:
+            return
+        for request in protocol.event_timer_requests(self.node_id, self.period_ms):
+            self._sdo_write(request, f"a sample period of {self.period_ms} ms", timeout_s)
+
+    def _sdo_write(self, request: tuple[int, bytes], what: str, timeout_s: float) -> None:
+        cob_id, data = request
+        index, sub = data[1] | data[2] << 8, data[3]
         self._sdo_replies.clear()
-        self._send(*protocol.tare_request(self.node_id))
+        self._send(cob_id, data)
         deadline = time.monotonic() + timeout_s
         while not self._sdo_replies:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise DeviceTimeoutError(
-                    f"F/T sensor node {self.node_id}: no answer to tare in {timeout_s} s")
+                    f"F/T sensor node {self.node_id}: no answer to {what} in {timeout_s} s")
             self._receive(remaining)
-        ok, abort = protocol.decode_sdo_reply(self._sdo_replies.popleft())
+        ok, abort = protocol.decode_sdo_reply(self._sdo_replies.popleft(), index, sub)
         if not ok:
-            raise DeviceOperationError(f"F/T sensor refused tare: SDO abort code {abort:#010x}")
+            raise DeviceOperationError(
+                f"F/T sensor refused {what} (object {index:#06x}/{sub}): SDO abort code {abort:#010x}")

@@ -50,4 +50,5 @@ def open_ft_sensor(config: FtConfig) -> CanFtSensor:
         node_id=config.node_id,
         counts_per_newton=config.counts_per_newton,
         counts_per_newton_metre=config.counts_per_newton_metre,
+        rate_hz=config.rate_hz,
     )

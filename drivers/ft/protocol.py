@@ -18,7 +18,10 @@ Other frames: NMT 0x000 [command, n] (0x01 start, 0x02 stop, 0x80 pre-operationa
 boot-up 0x700 + n [0x00]; EMCY 0x080 + n [error code LE u16, error register, 5 vendor bytes]; tare
 is an SDO expedited download of 1 to object 0x2000 sub 1: request 0x600 + n
 [0x2F, 0x00, 0x20, 0x01, 0x01, 0, 0, 0], reply 0x580 + n [0x60, 0x00, 0x20, 0x01, 0, 0, 0, 0] or an
-abort [0x80, index LE, sub, abort code LE u32].
+abort [0x80, index LE, sub, abort code LE u32]. The sample period is the transmit PDOs' event timer
+(CANopen object 0x1800 sub 5 for the force PDO, 0x1801 sub 5 for the torque PDO; u16 milliseconds,
+1 after boot): an SDO expedited download of 2 bytes [0x2B, index LE, 5, ms LE u16, 0, 0] sets it, and
+the sensor samples both PDOs together at the period last written to either.
 """
 
 from __future__ import annotations
@@ -41,6 +44,10 @@ NMT = 0x000
 
 TARE_INDEX = 0x2000
 TARE_SUBINDEX = 0x01
+EVENT_TIMER_INDICES = (0x1800, 0x1801)    # TPDO1 (force) and TPDO2 (torque) communication parameters
+EVENT_TIMER_SUBINDEX = 0x05
+SDO_ABORT_NO_OBJECT = 0x06020000          # object does not exist in the object dictionary
+SDO_ABORT_VALUE_RANGE = 0x06090030        # value range of parameter exceeded
 
 INT16_MAX = 32767
 
@@ -119,31 +126,61 @@ def nmt(command: NmtCommand, node_id: int) -> tuple[int, bytes]:
     return NMT, bytes([command, node_id])
 
 
-def tare_request(node_id: int) -> tuple[int, bytes]:
+def sdo_download(node_id: int, index: int, sub: int, value: int, size: int) -> tuple[int, bytes]:
+    """An expedited SDO download request writing `value` (`size` bytes, 1..4, little-endian)."""
     _check_node(node_id)
-    return SDO_REQUEST + node_id, bytes([0x2F, TARE_INDEX & 0xFF, TARE_INDEX >> 8, TARE_SUBINDEX, 1, 0, 0, 0])
+    if not 1 <= size <= 4 or not 0 <= value < 1 << (8 * size):
+        raise ProtocolError(f"SDO download of {value} does not fit {size} bytes")
+    command = 0x23 | (4 - size) << 2  # expedited, size indicated: 0x2F one byte .. 0x23 four
+    return SDO_REQUEST + node_id, bytes([command, index & 0xFF, index >> 8, sub]) + value.to_bytes(
+        4, "little")
 
 
-def tare_reply(node_id: int, abort_code: int = 0) -> tuple[int, bytes]:
-    """Device side: the SDO answer to a tare request (abort when `abort_code`)."""
-    head = bytes([TARE_INDEX & 0xFF, TARE_INDEX >> 8, TARE_SUBINDEX])
+def decode_sdo_download(data: bytes) -> tuple[int, int, int]:
+    """Device side: (index, sub, value) of an expedited SDO download; ProtocolError otherwise."""
+    if len(data) != 8:
+        raise ProtocolError(f"SDO request has {len(data)} bytes, expected 8")
+    command = data[0]
+    if command & 0xF3 != 0x23:
+        raise ProtocolError(f"SDO command byte {command:#04x} is not an expedited download")
+    size = 4 - (command >> 2 & 0x3)
+    return data[1] | data[2] << 8, data[3], int.from_bytes(bytes(data[4:4 + size]), "little")
+
+
+def sdo_reply(node_id: int, index: int, sub: int, abort_code: int = 0) -> tuple[int, bytes]:
+    """Device side: the SDO answer to a download of object index/sub (an abort when `abort_code`)."""
+    head = bytes([index & 0xFF, index >> 8, sub])
     if abort_code:
         return SDO_REPLY + node_id, bytes([0x80]) + head + struct.pack("<I", abort_code)
     return SDO_REPLY + node_id, bytes([0x60]) + head + bytes(4)
 
 
-def decode_sdo_reply(data: bytes) -> tuple[bool, int]:
-    """(ok, abort code) of an SDO download reply for the tare object; ProtocolError otherwise."""
+def decode_sdo_reply(data: bytes, index: int = TARE_INDEX, sub: int = TARE_SUBINDEX) -> tuple[bool, int]:
+    """(ok, abort code) of an SDO download reply for object index/sub; ProtocolError otherwise."""
     if len(data) != 8:
         raise ProtocolError(f"SDO reply has {len(data)} bytes, expected 8")
-    index, sub = data[1] | data[2] << 8, data[3]
-    if (index, sub) != (TARE_INDEX, TARE_SUBINDEX):
-        raise ProtocolError(f"SDO reply for object {index:#06x}/{sub}, expected the tare object")
+    got_index, got_sub = data[1] | data[2] << 8, data[3]
+    if (got_index, got_sub) != (index, sub):
+        raise ProtocolError(f"SDO reply for object {got_index:#06x}/{got_sub}, expected {index:#06x}/{sub}")
     if data[0] == 0x60:
         return True, 0
     if data[0] == 0x80:
         return False, struct.unpack("<I", bytes(data[4:8]))[0]
     raise ProtocolError(f"SDO reply command byte {data[0]:#04x} is neither 0x60 nor 0x80")
+
+
+def tare_request(node_id: int) -> tuple[int, bytes]:
+    return sdo_download(node_id, TARE_INDEX, TARE_SUBINDEX, 1, 1)
+
+
+def tare_reply(node_id: int, abort_code: int = 0) -> tuple[int, bytes]:
+    """Device side: the SDO answer to a tare request (abort when `abort_code`)."""
+    return sdo_reply(node_id, TARE_INDEX, TARE_SUBINDEX, abort_code)
+
+
+def event_timer_requests(node_id: int, period_ms: int) -> list[tuple[int, bytes]]:
+    """The SDO downloads that set both transmit PDOs' event timer (the sample period) to `period_ms`."""
+    return [sdo_download(node_id, index, EVENT_TIMER_SUBINDEX, period_ms, 2) for index in EVENT_TIMER_INDICES]
 
 
 def emcy(node_id: int, error_code: int, error_register: int) -> tuple[int, bytes]:

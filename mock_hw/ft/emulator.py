@@ -1,6 +1,7 @@
-"""The CAN force/torque sensor emulator: the device's logic, and the 1 kHz loop that puts it on a bus.
+"""The CAN force/torque sensor emulator: the device's logic, and the loop that puts it on a bus.
 
-`FtSensorModel` is the sensor: NMT state, tare (SDO 0x2000/1), calibration to counts, noise, drift,
+`FtSensorModel` is the sensor: NMT state, tare (SDO 0x2000/1), the sample period (the PDOs' event
+timer, SDO 0x1800/5 and 0x1801/5; 1 ms after boot), calibration to counts, noise, drift,
 saturation, status byte and counter, with faults by parameter (`FtFaults`) or on demand
 (`drop_next`, `fault_for`, `bus_off_for`). `SensorLoop` ticks it at the sample rate and hands the
 frames to a transport (`socketcand.py` for other processes, python-can's `virtual` bus in one).
@@ -18,6 +19,7 @@ import numpy as np
 
 from spinemotion.drivers.ft import protocol
 from spinemotion.drivers.ft.protocol import Status
+from spinemotion.errors import ProtocolError
 
 log = logging.getLogger(__name__)
 
@@ -127,14 +129,26 @@ class FtSensorModel:
         return []
 
     def _sdo(self, data: bytes) -> Frame:
-        expected = protocol.tare_request(self.node_id)[1]
-        if data[:5] != expected[:5]:
-            return protocol.tare_reply(self.node_id, abort_code=0x06020000)  # object does not exist
-        # the present load becomes zero, averaged over 32 readings as sensors do
-        self._bias = np.mean([self._raw() for _ in range(TARE_SAMPLES)], axis=0)
-        self._tared = True
-        self.counters.tares += 1
-        return protocol.tare_reply(self.node_id)
+        try:
+            index, sub, value = protocol.decode_sdo_download(data)
+        except ProtocolError:  # not an expedited download: the sensor supports nothing else
+            head = bytes(data[1:4]).ljust(3, b"\0")
+            index, sub, value = head[0] | head[1] << 8, head[2], None
+        if (index, sub) == (protocol.TARE_INDEX, protocol.TARE_SUBINDEX) and value is not None:
+            if value != 1:
+                return protocol.tare_reply(self.node_id, protocol.SDO_ABORT_VALUE_RANGE)
+            # the present load becomes zero, averaged over 32 readings as sensors do
+            self._bias = np.mean([self._raw() for _ in range(TARE_SAMPLES)], axis=0)
+            self._tared = True
+            self.counters.tares += 1
+            return protocol.tare_reply(self.node_id)
+        timer = index in protocol.EVENT_TIMER_INDICES and sub == protocol.EVENT_TIMER_SUBINDEX
+        if timer and value is not None:
+            if not 1 <= value <= 1000:
+                return protocol.sdo_reply(self.node_id, index, sub, protocol.SDO_ABORT_VALUE_RANGE)
+            self.rate_hz = 1000.0 / value  # both PDOs of a sample go out together
+            return protocol.sdo_reply(self.node_id, index, sub)
+        return protocol.sdo_reply(self.node_id, index, sub, protocol.SDO_ABORT_NO_OBJECT)
 
     # -- frames out ------------------------------------------------------------------------------
 
@@ -224,9 +238,9 @@ class SensorLoop:
         self._thread.join(timeout=2.0)
 
     def _run(self) -> None:
-        period = 1.0 / self.model.rate_hz
         next_tick = time.monotonic()
         while not self._stop.is_set():
+            period = 1.0 / self.model.rate_hz  # the driver may set the event timer at any time
             for arbitration_id, data in self._poll():
                 replies = self.model.on_frame(arbitration_id, data)
                 if replies:

@@ -1,6 +1,7 @@
 """`spinemotion node mock_ft`: the F/T sensor emulator behind a socketcand server on `ft.port`.
 
-It puts the true contact force of `sim/probe` on the bus at 1 kHz as the sensor sees it (rotated
+It puts the true contact force of `sim/probe` on the bus at its rate (1 kHz until the driver sets
+the event timer) as the sensor sees it (rotated
 into the sensor frame, with the torque about the sensor origin). Noise, drift and drop rate come from
 the node's args (FtFaults fields; default 0.02 N / 0.0005 Nm noise).
 """
@@ -26,7 +27,7 @@ DEFAULT_FAULTS = {"noise_N": 0.02, "noise_Nm": 0.0005}
 def wrench_source(world: WorldView, truth: RigTruth):
     """The true wrench in the sensor frame, computed once per probe state.
 
-    The sensor samples at 1 kHz, `sim/probe` comes at 250 Hz: the wrench of a probe state is kept
+    The sensor samples at up to 1 kHz, `sim/probe` comes at 250 Hz: the wrench of a probe state is kept
     until the next one arrives (the world hands out the same object until then), which saves three
     of four transforms (a sixth of the emulator's CPU) and gives the same readings.
     """
