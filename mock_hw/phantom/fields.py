@@ -93,12 +93,10 @@ class VertebraField:
     def gradient(self, points_L: np.ndarray) -> np.ndarray:
         """Unit outward normals (SDF gradient by central differences) at points near the surface."""
         points_L = np.asarray(points_L, dtype=float)
-        h = self.spacing_m
-        grads = np.empty_like(points_L)
-        for axis in range(3):
-            step = np.zeros(3)
-            step[axis] = h
-            grads[:, axis] = self.sample_linear(points_L + step) - self.sample_linear(points_L - step)
+        steps = np.eye(3) * self.spacing_m
+        around = np.concatenate([points_L[None] + steps[:, None], points_L[None] - steps[:, None]])
+        values = self.sample_linear(around.reshape(-1, 3)).reshape(6, -1)  # one lookup for all six
+        grads = (values[:3] - values[3:]).T
         norms = np.linalg.norm(grads, axis=1, keepdims=True)
         return grads / np.maximum(norms, 1e-12)
 
