@@ -219,13 +219,17 @@ class SensorLoop:
     """Ticks a model at its rate in a thread; `emit(frames)` sends, `poll()` returns incoming frames.
 
     Late ticks are caught up (the sensor's counter never skips) up to MAX_CATCH_UP at once; beyond
-    that they are skipped and counted as overruns (the driver then sees a counter gap)."""
+    that they are skipped and counted as overruns (the driver then sees a counter gap). Between ticks
+    the loop sleeps until the next one, or until a transport that can tell sets `frame_arrived`; one
+    that cannot passes `poll_every_s` (python-can's virtual bus is polled every 2 ms)."""
 
     def __init__(self, model: FtSensorModel, emit: Callable[[list[Frame]], None],
-                 poll: Callable[[], list[Frame]] = list) -> None:
+                 poll: Callable[[], list[Frame]] = list, poll_every_s: float | None = None) -> None:
         self.model = model
         self._emit = emit
         self._poll = poll
+        self._poll_every_s = poll_every_s
+        self.frame_arrived = threading.Event()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="ft-sensor-loop", daemon=True)
 
@@ -257,7 +261,11 @@ class SensorLoop:
                 next_tick += period
             if frames:
                 self._emit(frames)
-            time.sleep(max(0.0, min(next_tick - time.monotonic(), 0.002)))
+            wait = next_tick - time.monotonic()
+            if self._poll_every_s is not None:
+                wait = min(wait, self._poll_every_s)
+            if self.frame_arrived.wait(max(0.0, wait)):
+                self.frame_arrived.clear()
 
 
 def wrench_in_sensor(T_R_F: np.ndarray, force_R: np.ndarray, T_F_S: np.ndarray,
@@ -278,7 +286,7 @@ class PythonCanTransport:
 
         self._can = can
         self.bus = bus
-        self.loop = SensorLoop(model, self._emit, self._poll)
+        self.loop = SensorLoop(model, self._emit, self._poll, poll_every_s=0.002)
 
     def _emit(self, frames: list[Frame]) -> None:
         for arbitration_id, data in frames:

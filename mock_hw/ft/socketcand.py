@@ -202,6 +202,7 @@ class SocketcandServer:
                 log.warning("socketcand: malformed send %r", command[:60])
                 return
             self._incoming.append(frame)
+            self.loop.frame_arrived.set()  # the sensor answers now, not at its next sample
         else:
             self.bad_commands += 1
             client.send(b"< error unknown command >")
