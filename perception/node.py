@@ -6,9 +6,11 @@ model's levels, for vertebra labels); publishes `us/bone_mask` and, while tracki
 (compounds the frames since `sweep_start` into `<output_dir>/<reason or 'sweep'>.ply` and `.nrrd`;
 the reply's reason is the PLY path), `track_start`, `track_stop`.
 
-Frames are processed in one worker thread, always the newest (`spinemotion.handover.Latest`): a frame
+Frames are processed in a worker thread, always the newest (`spinemotion.handover.Latest`): a frame
 that a newer one replaced before the worker took it is skipped and counted (`skipped_frames`), so a
-stall costs frames, never latency that stays. The bus callbacks only hand over (frames, robot states,
+stall costs frames, never latency that stays. While tracking, the U-Net runs in a second thread on
+every `track_segment_every`-th frame and its mask replaces the carried one when done, so a frame's
+motion waits for the flow only. The bus callbacks only hand over (frames, robot states,
 the model's levels) and never wait for the worker's lock: a callback that blocks holds up Zenoh's
 receive thread and with it every other stream of this process.
 """
@@ -91,14 +93,17 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     apply_node_nice(config, name)  # the live path's deadline: args.nice in the rig config
     cv2.setNumThreads(config.perception.threads)  # DIS's pool would spin beside the graph's other nodes
     pipeline = PerceptionPipeline(config.perception, chain_from_config(config.calibration))
+    pipeline.segment_in_background = True  # `_segment_tracked_frames` below
     frames: Latest[UsFrame] = Latest()
+    to_segment: Latest[tuple[np.ndarray, tuple[float, float], int]] = Latest()
     models: Latest[dict[str, np.ndarray]] = Latest()
     flange: deque[tuple[int, np.ndarray]] = deque(maxlen=4096)  # robot states, drained by the worker
     counters = {"decode_errors": 0, "process_errors": 0}
     lock = threading.Lock()  # the pipeline is used by the worker and by command handlers
 
     def all_counters() -> dict[str, int]:
-        handover = {"received_frames": frames.put_count, "skipped_frames": frames.skipped}
+        handover = {"received_frames": frames.put_count, "skipped_frames": frames.skipped,
+                    "segmentations_skipped": to_segment.skipped}
         return {**pipeline.counters, **counters, **handover}
 
     with NodeRuntime(config, name, counters=all_counters) as node:
@@ -128,6 +133,8 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
         bus.subscriber("robot/state", RobotState, on_state)
         bus.subscriber("fusion/vertebrae", VertebraPoses, on_vertebrae)
         _serve_commands(bus, pipeline, lock, lambda: _drain(pipeline, flange))
+        threading.Thread(target=_segment_tracked_frames, name="perception-segment", daemon=True,
+                         args=(pipeline, to_segment, lock, stop, counters, bus.rate_log)).start()
         node.status = "ok"
         while not stop.is_set():
             msg = frames.take(0.2)
@@ -149,11 +156,33 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
                 counters["process_errors"] += 1
                 bus.rate_log.warning("process", "%s: frame %d failed: %r", name, msg.frame_counter, err)
                 continue
+            if result.segment_later:
+                to_segment.put((image, (msg.spacing_x, msg.spacing_y), int(msg.stamp_ns)))
             if result.motion is not None:  # the tracked motion first: it is what live tracking waits for
                 motions.put(
                     motion_message(msg, result, config.perception.track_level, config.perception.flow)
                 )
             masks.put(mask_message(msg, result))
+
+
+def _segment_tracked_frames(pipeline: PerceptionPipeline, requests: Latest, lock: threading.Lock,
+                            stop: threading.Event, counters: dict[str, int], rate_log) -> None:
+    """While tracking, the U-Net runs here on the newest frame the pipeline asked for, outside the
+    lock (ONNX Runtime and OpenCV release the GIL), so the frame-to-motion path is flow only; the mask
+    is handed back, moved by the motion tracked since its frame."""
+    while not stop.is_set():
+        request = requests.take(0.2)
+        if request is None:
+            continue
+        image, spacing, stamp_ns = request
+        try:
+            mask = pipeline.segmenter.segment(image, spacing).mask
+        except Exception as err:  # one bad frame must not end the worker; the carried mask stays
+            counters["process_errors"] += 1
+            rate_log.warning("segment", "background segmentation of frame %d failed: %r", stamp_ns, err)
+            continue
+        with lock:
+            pipeline.adopt_segmentation(mask, spacing, stamp_ns)
 
 
 def _drain(pipeline: PerceptionPipeline, flange: deque) -> None:

@@ -37,6 +37,7 @@ POSE_TOLERANCE_NS = int(20e6)  # a frame's pose: interpolated, or held at most t
 # processed as soon as it arrives is often newer than the last robot state (20 Hz on the mock rig):
 # labels may hold the last pose this long (the probe moves <= 2.5 mm in it at the sweep's 10 mm/s).
 LABEL_POSE_TOLERANCE_NS = int(250e6)
+TRACK_HISTORY_FRAMES = 256  # a background segmentation older than this many frames is stale
 
 
 def load_transform(path: Path | None, what: str) -> np.ndarray:
@@ -72,6 +73,7 @@ class FrameResult:
     latency_s: float
     T_C_U: np.ndarray | None  # None when no robot pose covers the frame
     motion: TrackStep | None = None
+    segment_later: bool = False  # tracking with `segment_in_background`: segment this frame off the path
 
 
 @dataclass
@@ -102,6 +104,11 @@ class PerceptionPipeline:
         self._seg_labels: np.ndarray | None = None  # tracking: the last segmented frame's labels,
         self._carry_px = np.zeros(2)               # and the tracked motion since it (px)
         self._since_seg = 0
+        self._totals_px: dict[int, np.ndarray] = {}  # tracking: total motion at each recent frame
+        # Set by a caller that segments the frames `process` marks `segment_later` in another thread
+        # and hands the masks back through `adopt_segmentation` (the perception node does): the
+        # tracked motion then never waits for the U-Net.
+        self.segment_in_background = False
         self.counters = {
             "frames": 0,
             "bad_frames": 0,
@@ -110,6 +117,8 @@ class PerceptionPipeline:
             "track_steps": 0,
             "track_invalid": 0,
             "stale_poses": 0,
+            "segmentations_adopted": 0,
+            "segmentations_stale": 0,
         }
 
     # --- inputs -------------------------------------------------------------------------------
@@ -138,13 +147,16 @@ class PerceptionPipeline:
         start = time.perf_counter()
         T_C_U = self.frame_pose(stamp_ns)
         labels, method = self._carried_labels(image), f"{self.segmenter.method}+flow"
+        segment_later = False
+        if labels is not None and self._since_seg >= self.config.track_segment_every:
+            segment_later, self._since_seg = True, 0  # background only: the due frame is requested
         if labels is None:
             labels, method = self._segment(image, spacing_m, stamp_ns, T_C_U), self.segmenter.method
         motion = self._track(image, labels, spacing_m, stamp_ns)
         if method == self.segmenter.method and self.tracker is not None:  # motion from this frame on
             self._seg_labels, self._carry_px, self._since_seg = labels, np.zeros(2), 0
         self._record(image, labels, stamp_ns, spacing_m)
-        return FrameResult(labels, method, time.perf_counter() - start, T_C_U, motion)
+        return FrameResult(labels, method, time.perf_counter() - start, T_C_U, motion, segment_later)
 
     def _segment(self, image, spacing_m, stamp_ns: int, T_C_U: np.ndarray | None) -> np.ndarray:
         """Bone mask of the frame, labelled vertebra-wise when the model and the frame's pose are known."""
@@ -153,14 +165,29 @@ class PerceptionPipeline:
         except ProtocolError:
             self.counters["bad_frames"] += 1
             raise
+        return self._labelled(seg.mask, spacing_m, stamp_ns, T_C_U)
+
+    def _labelled(self, mask, spacing_m, stamp_ns: int, T_C_U: np.ndarray | None) -> np.ndarray:
         T_label = T_C_U if T_C_U is not None else self.frame_pose(stamp_ns, self._label_poses)
         if T_label is None:
             self.counters["no_pose"] += 1
         if self.labeller is not None and T_label is not None:
-            labels = self.labeller.label_mask(seg.mask, T_label, spacing_m)
-        else:
-            labels = unlabelled(seg.mask)
-        return labels
+            return self.labeller.label_mask(mask, T_label, spacing_m)
+        return unlabelled(mask)
+
+    def adopt_segmentation(self, mask: np.ndarray, spacing_m, stamp_ns: int) -> bool:
+        """A bone mask segmented off the path for the tracked frame `stamp_ns` (`segment_later`):
+        labelled, moved by the motion tracked since that frame, it replaces the carried labels.
+        False (counted stale) when tracking restarted or stopped meanwhile."""
+        total_then = self._totals_px.get(int(stamp_ns))
+        if self.tracker is None or total_then is None:
+            self.counters["segmentations_stale"] += 1
+            return False
+        labels = self._labelled(mask, spacing_m, stamp_ns, self.frame_pose(stamp_ns))
+        latest = next(reversed(self._totals_px.values()))  # frames are tracked in stamp order
+        self._seg_labels, self._carry_px = labels, latest - total_then
+        self.counters["segmentations_adopted"] += 1
+        return True
 
     def _carried_labels(self, image: np.ndarray) -> np.ndarray | None:
         """While tracking, between segmented frames (`track_segment_every`): the last segmented labels
@@ -168,7 +195,9 @@ class PerceptionPipeline:
         region is widened by a band, so the carried mask selects the same bone; the U-Net, the most
         costly step, then runs on every k-th frame only. None when this frame must be segmented."""
         every = self.config.track_segment_every
-        if self.tracker is None or self._seg_labels is None or self._since_seg + 1 >= every:
+        if self.tracker is None or self._seg_labels is None:
+            return None
+        if self._since_seg + 1 >= every and not self.segment_in_background:
             return None
         if self._seg_labels.shape != image.shape:
             return None
@@ -226,6 +255,7 @@ class PerceptionPipeline:
     def stop_tracking(self) -> np.ndarray | None:
         tracker, self.tracker, self._track_pending = self.tracker, None, False
         self._seg_labels = None
+        self._totals_px.clear()
         return None if tracker is None else tracker.total_m
 
     def tracked_index(self) -> int | None:
@@ -239,6 +269,7 @@ class PerceptionPipeline:
                 self._flow = get_flow(self.config)
             self.tracker = DisplacementTracker(self._flow, spacing_m)
             self._track_pending = False
+            self._totals_px.clear()
         if self.tracker is None:
             return None
         k = self.tracked_index()
@@ -249,4 +280,8 @@ class PerceptionPipeline:
             self.counters["track_steps"] += 1
             self.counters["track_invalid"] += int(not step.valid)
             self._carry_px += step.step_m / np.asarray(spacing_m, dtype=float)
+        total_px = self.tracker.total_m / np.asarray(spacing_m, dtype=float)
+        self._totals_px[int(stamp_ns)] = total_px
+        if len(self._totals_px) > TRACK_HISTORY_FRAMES:
+            del self._totals_px[next(iter(self._totals_px))]
         return step

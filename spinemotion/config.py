@@ -202,6 +202,7 @@ class PerceptionConfig(Section):
     unet_model: Path | None = None
     bone_threshold: float = Field(0.5, gt=0, lt=1)
     flow: Literal["raft", "dis"] = "dis"       # measured better than the committed RAFT (its model card)
+    dis_preset: Literal["medium", "fast", "ultrafast"] = "medium"  # OpenCV DIS: medium is the baseline
     raft_model: Path | None = None
     track_level: str = "L1"                    # the vertebra the probe holds during live tracking
     track_segment_every: int = Field(2, ge=1)  # live tracking: U-Net every k-th frame, flow moves the mask

@@ -59,6 +59,13 @@ def test_raft_follows_axial_motion_both_ways():
         assert dy_est == pytest.approx(dy, abs=0.35) and abs(dx_est) < CASES["raft"][1], dy
 
 
+def test_the_dis_preset_comes_from_the_config():
+    assert get_flow(PerceptionConfig(), "dis").preset == "medium"  # the baseline RAFT is judged by
+    assert get_flow(PerceptionConfig(dis_preset="fast"), "dis").preset == "fast"
+    with pytest.raises(ValueError, match="dis_preset"):
+        PerceptionConfig(dis_preset="slow")
+
+
 def test_flow_refuses_mismatched_frames():
     with pytest.raises(ProtocolError, match="one size"):
         DisFlow().flow(np.zeros((64, 64), np.uint8), np.zeros((64, 32), np.uint8))

@@ -20,6 +20,7 @@ class DisFlow:
     def __init__(self, preset: str = "medium") -> None:
         if preset not in PRESETS:
             raise ValueError(f"unknown DIS preset {preset!r}; expected one of {list(PRESETS)}")
+        self.preset = preset
         self._dis = cv2.DISOpticalFlow_create(PRESETS[preset])
 
     def flow(self, previous: np.ndarray, current: np.ndarray) -> np.ndarray:
