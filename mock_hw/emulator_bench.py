@@ -4,8 +4,8 @@ The mock rig runs every emulator beside the pipeline on the same cores, so what 
 cycle is taken from live tracking. Each emulator's own per-cycle work is run back to back (no sleeping,
 no Zenoh, no client) and timed in CPU seconds, then scaled to the mock rig's rates: the KUKA controller
 cycle at 1 kHz (FRI monitoring every 5th to a socket nobody answers, probe on the phantom's gelatin,
-`sim/probe` encoded at 250 Hz), the F/T sample at 1 kHz with socketcand formatting and a new
-`sim/probe` every 4th sample, the US machine's B-mode frame over the spine at 30 Hz with its screen and
+`sim/probe` encoded at 250 Hz), the F/T sample at the rig's `ft.rate_hz` with socketcand formatting
+and a new `sim/probe` every 4 ms, the US machine's B-mode frame over the spine at 30 Hz with its screen and
 JPEG. Per-process figures in a running graph (wake-ups, Zenoh, sockets) are `bench soak`'s cpu_percent.
 """
 
@@ -76,7 +76,8 @@ def kuka_cycle(cycles: int) -> dict:
             "in_contact": in_contact, "monitoring_sent": sent}
 
 
-def ft_sample(samples: int) -> dict:
+def ft_sample(samples: int, config: str) -> dict:
+    from spinemotion.config import load_config
     from spinemotion.geometry import to_quat
     from spinemotion.mock_hw.device_world import BusWorld, RigTruth, resting_probe
     from spinemotion.mock_hw.ft.emulator import FtFaults, FtSensorModel
@@ -99,14 +100,17 @@ def ft_sample(samples: int) -> dict:
     model = FtSensorModel(wrench_source(world, truth), faults=FtFaults(noise_N=0.02, noise_Nm=0.0005))
     model.operational = True
 
+    rate_hz = load_config(config).ft.rate_hz
+    per_probe = max(1, round(rate_hz / 250))  # sim/probe comes at 250 Hz
+
     def step(i: int) -> bytes:
-        if i % 4 == 0:
-            world._on_probe(messages[(i // 4) % len(messages)])  # as the subscriber callback does
+        if i % per_probe == 0:
+            world._on_probe(messages[(i // per_probe) % len(messages)])  # as the subscriber callback does
         stamp = time.time()
-        return b"".join(format_frame(f, stamp) for f in model.tick(0.001))
+        return b"".join(format_frame(f, stamp) for f in model.tick(1.0 / rate_hz))
 
     us = cpu_us_per_call(step, samples)
-    return {"us_per_sample": round(us, 1), "rate_hz": 1000, "core_percent": round(us * 1000 / 1e4, 1)}
+    return {"us_per_sample": round(us, 1), "rate_hz": rate_hz, "core_percent": round(us * rate_hz / 1e4, 1)}
 
 
 def us_frame(frames: int, config: str) -> dict:
@@ -139,7 +143,7 @@ def us_frame(frames: int, config: str) -> dict:
 
 def run_bench(cycles: int = 5000, frames: int = 60, config: str = "configs/mock.yaml") -> dict:
     """Each emulator's CPU per cycle and its share of one core at the mock rig's rates (`config`)."""
-    result = {"kuka_controller_cycle": kuka_cycle(cycles), "ft_sample": ft_sample(cycles),
+    result = {"kuka_controller_cycle": kuka_cycle(cycles), "ft_sample": ft_sample(cycles, config),
               "us_frame": us_frame(frames, config)}
     result["core_percent_total"] = round(sum(r["core_percent"] for r in result.values()), 1)
     result["load_average"] = list(os.getloadavg())

@@ -13,9 +13,13 @@ def test_kuka_cycle_is_timed_in_contact_with_the_phantom() -> None:
     assert result["us_per_cycle"] > 0
 
 
-def test_ft_sample_is_timed() -> None:
-    result = ft_sample(300)
-    assert result["us_per_sample"] > 0
+def test_ft_sample_is_timed_at_the_rigs_sensor_rate(tmp_path) -> None:
+    assert ft_sample(300, "configs/mock.yaml")["rate_hz"] == 250  # the mock rig's ft.rate_hz
+    config = tmp_path / "rig.yaml"
+    config.write_text("ft:\n  rate_hz: 500\n")
+    result = ft_sample(300, str(config))
+    assert result["us_per_sample"] > 0 and result["rate_hz"] == 500
+    assert result["core_percent"] == round(result["us_per_sample"] * 500 / 1e4, 1)
 
 
 def test_cpu_us_per_call_counts_cpu_not_sleep() -> None:
