@@ -89,6 +89,8 @@ def test_configured_rate_sets_the_event_timer_and_the_stream_follows(server):
         assert all((b - a) % 256 == 1 for a, b in itertools.pairwise(counters))
         assert ft.counters.missing == 0  # the by-time gap check uses the same 4 ms period
         ft.tare()  # other SDOs still answer once the period is set
+    server.model.on_frame(*protocol.nmt(protocol.NmtCommand.RESET_NODE, 5))
+    assert server.model.rate_hz == 1000.0  # a reset restores the boot period, as a device does
 
 
 def test_unsupported_rates_and_a_sensor_without_the_event_timer_are_refused():

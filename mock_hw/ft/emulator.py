@@ -64,6 +64,7 @@ class FtSensorModel:
         self.counts_per_newton_metre = counts_per_newton_metre
         self.faults = faults or FtFaults()
         self.rate_hz = rate_hz
+        self._boot_rate_hz = rate_hz  # what a reset restores (the event timer is not stored)
         self.counters = ModelCounters()
         self.operational = False
         self._wrench = wrench
@@ -125,6 +126,7 @@ class FtSensorModel:
             self.operational = False
             self._bias[:] = 0.0
             self._tared = False
+            self.rate_hz = self._boot_rate_hz
             return [(protocol.BOOTUP + self.node_id, b"\x00")]
         return []
 
