@@ -136,4 +136,6 @@ def test_masks_sweep_and_tracking_over_the_bus(node, tmp_path):
     frames.put(UsFrame(stamp_ns=time.time_ns(), frame_counter=99, width=100, height=100, data=b"\0" * 10))
     send(20)
     assert wait_until(lambda: health and health[-1].counters.get("decode_errors", 0) >= 1, 5.0)
+    # while tracking, the U-Net ran off the path on every 2nd frame and its masks came back
+    assert health[-1].counters.get("segmentations_adopted", 0) >= 1
     assert bus.call("perception", "track_stop", SimpleRequest(), CommandReply).accepted
