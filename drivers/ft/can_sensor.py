@@ -236,7 +236,7 @@ class CanFtSensor(ForceTorqueSensor):
 
     def _sdo_write(self, request: tuple[int, bytes], what: str, timeout_s: float) -> None:
         cob_id, data = request
-        index, sub = data[1] | data[2] << 8, data[3]
+        index, sub, _ = protocol.decode_sdo_download(data)  # the object the reply must name
         self._sdo_replies.clear()
         self._send(cob_id, data)
         deadline = time.monotonic() + timeout_s
