@@ -112,10 +112,23 @@ def segmentation_frames(
 
 
 def true_flow(
-    world: World, T_P_U0: np.ndarray, poses0: dict, T_P_U1: np.ndarray, poses1: dict, step: int = 4
+    world: World,
+    T_P_U0: np.ndarray,
+    poses0: dict,
+    T_P_U1: np.ndarray,
+    poses1: dict,
+    frame0=None,
+    step: int = 4,
 ) -> np.ndarray:
-    """Dense true motion (H, W, 2) in pixels from frame 0 to frame 1: where the tissue (and bone) at
-    each pixel of frame 0 is in frame 1, from the phantom's own tissue model; in-plane part only."""
+    """Dense true motion (H, W, 2) in pixels from frame 0 to frame 1, in-plane part only: where what
+    each pixel of frame 0 shows is in frame 1.
+
+    Soft tissue follows the phantom's own tissue model, which blends towards the still block: even
+    next to a vertebra it moves less than the bone. The bone echo does not: where a scan line of
+    frame 0 (`frame0`, its BModeFrame) meets bone, the rows the simulator's echo pulse and its tail
+    dominate move rigidly with that vertebra. Deeper in the shadow the faint speckle is tissue again.
+    Without `frame0` every pixel follows the tissue model.
+    """
     import cv2
 
     sim, ph = world.sim, world.phantom
@@ -130,7 +143,31 @@ def true_flow(
     u1 = transform_points(inv(T_P_U1), p1)
     coarse = np.stack([(u1[:, 0] - pts_U[:, 0]) / sim.dx, (u1[:, 1] - pts_U[:, 1]) / sim.dy], axis=1)
     coarse = coarse.reshape((*rr.shape, 2)).astype(np.float32)
-    return cv2.resize(coarse, (W, H), interpolation=cv2.INTER_LINEAR)
+    flow = cv2.resize(coarse, (W, H), interpolation=cv2.INTER_LINEAR)
+    if frame0 is not None:
+        _move_with_bone(flow, world, T_P_U0, poses0, T_P_U1, poses1, frame0)
+    return flow
+
+
+def _move_with_bone(flow, world: World, T_P_U0, poses0, T_P_U1, poses1, frame0) -> None:
+    """Overwrites `flow` on each scan line's bone echo (from two pulse widths above the first bone
+    hit to four tail lengths below it, where `BModeSimulator._specular_lines` outshines the speckle)
+    with that vertebra's rigid motion."""
+    sim, ph = world.sim, world.phantom
+    H = flow.shape[0]
+    rows = np.arange(H)[:, None]
+    above_px, below_px = 2.0 * sim.sigma_axial_px, 4.0 * sim.probe.bone_tail_m / sim.dy
+    for k, level in enumerate(ph.levels, start=1):
+        cols = np.flatnonzero((frame0.bone_level == k) & np.isfinite(frame0.bone_depth_m))
+        if cols.size == 0:
+            continue
+        hit = frame0.bone_depth_m[cols][None, :] / sim.dy
+        r, c = np.nonzero((rows >= hit - above_px) & (rows <= hit + below_px))
+        c = cols[c]
+        pts_U = np.stack([c * sim.dx, r * sim.dy, np.zeros(r.size)], axis=1)
+        moved = transform_points(inv(T_P_U1) @ poses1[level] @ inv(poses0[level]) @ T_P_U0, pts_U)
+        flow[r, c, 0] = (moved[:, 0] - pts_U[:, 0]) / sim.dx
+        flow[r, c, 1] = (moved[:, 1] - pts_U[:, 1]) / sim.dy
 
 
 def flow_pairs(
@@ -151,9 +188,9 @@ def flow_pairs(
             T0 = random_probe(world, poses0, rng, transverse_fraction=0.9)
             slide = rng.uniform(-1, 1, 2) * max_step_px * np.array([sim.dx, sim.dy])
             T1 = T0 @ make_T(t=[-slide[0], -slide[1] * 0.2, rng.normal(0, 0.05e-3)])
-            img0, lab0 = sim.render(T0, poses0)
+            frame0 = sim.render_frame(T0, poses0)
             img1, _ = sim.render(T1, poses1)
-            yield img0, img1, true_flow(world, T0, poses0, T1, poses1), lab0
+            yield frame0.image, img1, true_flow(world, T0, poses0, T1, poses1, frame0), frame0.label
             done += 1
 
 
@@ -166,6 +203,7 @@ class TrackingSequence:
     spacing_m: tuple[float, float]
     level_index: int  # 1-based index of the tracked level
     direction: str
+    true_flows: np.ndarray | None = None  # (T-1, H, W, 2) float16 px, pair i -> i+1, when asked for
 
 
 def tracking_sequence(
@@ -177,9 +215,11 @@ def tracking_sequence(
     max_fraction: float = 1.0,
     level: str | None = None,
     data_seed: int = 0,
+    with_true_flow: bool = False,
 ) -> TrackingSequence:
     """The paper's live tracking: the probe held on the top vertebra in the axial plane while the
-    phantom bends from neutral to `max_fraction` (smooth ramp) over `duration_s`."""
+    phantom bends from neutral to `max_fraction` (smooth ramp) over `duration_s`; with
+    `with_true_flow`, also every pair's true dense motion (the same frames either way)."""
     from spinemotion.mock_hw.bmode import probe_pose
 
     rng = np.random.default_rng([data_seed, seed, 11])
@@ -194,11 +234,14 @@ def tracking_sequence(
     n = round(duration_s * rate_hz) + 1
     times = np.arange(n) / rate_hz
     fractions = max_fraction * 0.5 * (1 - np.cos(np.pi * times / duration_s))
-    images, labels, disp = [], [], []
-    surface_P = None
+    images, labels, disp, flows = [], [], [], []
+    surface_P = previous = None
     for f in fractions:
         poses = ph.pose_at(direction, float(f))
         frame = sim.render_frame(T_P_U, poses)
+        if with_true_flow and previous is not None:
+            flows.append(true_flow(world, T_P_U, previous[1], T_P_U, poses, previous[0]).astype(np.float16))
+        previous = frame, poses
         if surface_P is None:  # the tracked vertebra's visible surface in frame 0, in its own frame
             rows, cols = np.nonzero(frame.label == k)
             pts_U = np.stack([cols * sim.dx, rows * sim.dy, np.zeros(len(rows))], axis=1)
@@ -217,4 +260,5 @@ def tracking_sequence(
         sim.probe.spacing_m,
         k,
         direction,
+        np.array(flows) if with_true_flow else None,
     )
