@@ -57,12 +57,16 @@ def register(groups) -> None:
         json_out: Path | None = typer.Option(None, "--json"),
         pairs: int = typer.Option(15, help="Frame pairs per held-out anatomy for the end-point error."),
         figure: Path | None = typer.Option(None, help="Write a PNG of one tracked bend here."),
+        raft_model: Path | None = typer.Option(
+            None, help="Score this RAFT ONNX instead of the committed one (same inputs and outputs)."
+        ),
     ) -> None:
         """End-point error and integrated L1 displacement error over 2 s bends, RAFT-ONNX vs DIS."""
         from spinemotion.benchio import emit
+        from spinemotion.config import PerceptionConfig
         from spinemotion.perception.evaluation import eval_flow as run
 
-        emit(run(pairs_per_anatomy=pairs), json_out)
+        emit(run(pairs_per_anatomy=pairs, config=PerceptionConfig(raft_model=raft_model)), json_out)
         if figure is not None:
             from spinemotion.perception.figures import tracking_figure
 

@@ -222,7 +222,12 @@ def eval_flow(
     methods: tuple[str, ...] = ("raft", "dis"),
     config: PerceptionConfig | None = None,
 ) -> dict:
-    """End-point error on held-out pairs, and the integrated L1 displacement error over 2 s bends."""
+    """End-point error on held-out pairs, and the integrated L1 displacement error over 2 s bends.
+
+    Beside the methods, `reference_true_flow` is the same tracker fed the simulator's true flow: the
+    error the tracker itself leaves (out-of-plane motion, the region's median) with a perfect flow.
+    It is a bound for reading the methods' figures, never an estimate.
+    """
     config = config or PerceptionConfig()
     flows = {m: get_flow(config, m) for m in methods}
     epe = {m: {"all": [], "bone": []} for m in methods}
@@ -236,12 +241,16 @@ def eval_flow(
                     epe[m]["bone"].append(end_point_error(est, truth, near))
     seg = get_segmenter(config)
     tracking = {m: [] for m in methods}
+    reference = []
     sequences = []
     for anatomy, seed in simdata.held_out_anatomies():
         for direction in directions:
-            seq = simdata.tracking_sequence(anatomy, seed, direction, data_seed=TEST_DATA_SEED)
+            seq = simdata.tracking_sequence(
+                anatomy, seed, direction, data_seed=TEST_DATA_SEED, with_true_flow=True
+            )
             masks = [seg.segment(im, seq.spacing_m).mask for im in seq.images]
             true_total = seq.true_disp_m[-1]
+            reference.append(_tracking_error(_true_flow_track(seq, masks), seq.true_disp_m))
             sequences.append(
                 {
                     "anatomy": anatomy,
@@ -258,19 +267,18 @@ def eval_flow(
                     if step is not None:
                         est.append(step.total_m)
                 est = np.array(est)
-                err = np.linalg.norm(est - seq.true_disp_m, axis=1)
-                tracking[m].append(
-                    {"final_mm": float(err[-1] * 1e3), "rms_mm": float(np.sqrt(np.mean(err**2)) * 1e3)}
-                )
+                tracking[m].append(_tracking_error(est, seq.true_disp_m))
                 sequences[-1][f"{m}_displacement_mm"] = np.round(est[-1] * 1e3, 3).tolist()
+                sequences[-1][f"{m}_error_final_mm"] = round(tracking[m][-1]["final_mm"], 3)
+            sequences[-1]["reference_error_final_mm"] = round(reference[-1]["final_mm"], 3)
     out = {"pairs": len(epe[methods[0]]["all"]), "sequences": sequences, "methods": {}}
     for m in methods:
         out["methods"][m] = {
             "epe_px": round(float(np.mean(epe[m]["all"])), 4),
             "epe_bone_px": round(float(np.mean(epe[m]["bone"])), 4),
-            "integrated_error_final_mm": round(float(np.mean([t["final_mm"] for t in tracking[m]])), 3),
-            "integrated_error_rms_mm": round(float(np.mean([t["rms_mm"] for t in tracking[m]])), 3),
+            **_mean_tracking_error(tracking[m]),
         }
+    out["reference_true_flow"] = _mean_tracking_error(reference)
     if "raft" in methods and "dis" in methods:
         r, d = out["methods"]["raft"], out["methods"]["dis"]
         out["raft_over_dis_integrated_final"] = round(
@@ -278,6 +286,32 @@ def eval_flow(
         )
         out["goal_raft_at_most_70pct_of_dis"] = bool(out["raft_over_dis_integrated_final"] <= 0.7)
     return out
+
+
+def _tracking_error(est_m: np.ndarray, true_m: np.ndarray) -> dict[str, float]:
+    err = np.linalg.norm(est_m - true_m, axis=1)
+    return {"final_mm": float(err[-1] * 1e3), "rms_mm": float(np.sqrt(np.mean(err**2)) * 1e3)}
+
+
+def _mean_tracking_error(errors: list[dict[str, float]]) -> dict[str, float]:
+    return {
+        "integrated_error_final_mm": round(float(np.mean([e["final_mm"] for e in errors])), 3),
+        "integrated_error_rms_mm": round(float(np.mean([e["rms_mm"] for e in errors])), 3),
+    }
+
+
+def _true_flow_track(seq: simdata.TrackingSequence, masks: list[np.ndarray]) -> np.ndarray:
+    """The tracker's integration (region of the earlier frame's mask, median flow) over true flow."""
+    from spinemotion.perception.flow.tracker import region_displacement, region_of
+
+    spacing = np.asarray(seq.spacing_m)
+    total, out = np.zeros(2), [np.zeros(2)]
+    for flow, mask in zip(seq.true_flows, masks[:-1], strict=True):
+        found = region_displacement(flow.astype(np.float32), region_of(mask, seq.spacing_m))
+        if found is not None:
+            total = total + found[0] * spacing
+        out.append(total)
+    return np.array(out)
 
 
 def _near_bone(label: np.ndarray) -> np.ndarray:

@@ -57,3 +57,17 @@ def test_a_tracking_sequence_with_true_flow_has_the_same_frames():
     assert plain.true_flows is None
     assert with_flow.true_flows.shape == (len(plain.images) - 1, *plain.images.shape[1:], 2)
 
+
+def test_the_tracker_fed_true_flow_follows_a_lateral_bend():
+    """`eval flow`'s reference: with each pair's true flow, the tracker's integration alone."""
+    from spinemotion.perception.evaluation import _true_flow_track
+
+    seq = simdata.tracking_sequence(
+        "procedural", 901, "left_lateral", duration_s=0.5, max_fraction=0.4, data_seed=5, with_true_flow=True
+    )
+    masks = [label == seq.level_index for label in seq.labels]
+    est = _true_flow_track(seq, masks)
+    assert est.shape == seq.true_disp_m.shape
+    moved = abs(seq.true_disp_m[-1, 0])
+    assert moved > 3e-3
+    assert abs(est[-1, 0] - seq.true_disp_m[-1, 0]) < 0.05 * moved
