@@ -248,3 +248,20 @@ def test_shifted_validation_copy_keeps_the_flow_true():
 
         assert fit(0.0) > 0.97 and fit(1.5) < 0.8, i
     assert np.array_equal(out["image0"], data["image0"]) and not np.any(data["flow"])  # input untouched
+
+
+def test_region_bias_loss_is_the_mean_flow_error_near_bone():
+    from spinemotion.perception.training.train_raft import region_bias_loss
+
+    flow = torch.randn(2, 2, 16, 16)
+    near = torch.zeros(2, 16, 16)
+    near[0, 4:8, 2:12] = 1.0  # the second crop has no bone: it adds nothing
+    pred = flow.clone()
+    pred[0, 0] += 0.3  # a lateral bias...
+    pred[0, 1, 4:8, 2:7] += 1.0  # ...and an axial error on half of the region only
+    pred[0, 1, 12:, :] += 5.0  # off the region: not the tracker's business
+    pred.requires_grad_(True)
+    loss = region_bias_loss(pred, flow, near)
+    assert float(loss) == pytest.approx(0.5 * np.hypot(0.3, 0.5), rel=1e-5)
+    loss.backward()
+    assert pred.grad[0, :, 12:].abs().max() == 0 and pred.grad[0, :, 4:8, 2:12].abs().min() > 0

@@ -144,6 +144,17 @@ def sequence_loss(preds: list[torch.Tensor], flow: torch.Tensor, weight: torch.T
     return loss
 
 
+def region_bias_loss(pred: torch.Tensor, flow: torch.Tensor, near: torch.Tensor) -> torch.Tensor:
+    """|mean error| of the flow over each crop's near-bone pixels, in px (crops without bone add 0).
+
+    Why: the L1 tracker integrates the region's median flow over ~60 pairs, so a 0.1 px bias that
+    the per-pixel EPE hardly sees adds up to millimetres. The mean stands in for the median here
+    (differentiable, and equal to it for the bias the tracker accumulates)."""
+    count = near.sum(dim=(1, 2))
+    err = ((pred - flow) * near[:, None]).sum(dim=(2, 3)) / count.clamp(min=1)[:, None]
+    return (torch.linalg.vector_norm(err, dim=1) * (count > 0)).mean()
+
+
 def feature_match_loss(model: RAFTSmall, a: torch.Tensor, b: torch.Tensor, flow: torch.Tensor):
     """Supervises the feature encoder directly: the soft-argmax of each cell's level-0 correlation
     window should be the true motion in cells. Why: from scratch the update block's random response
@@ -232,6 +243,7 @@ def main() -> None:
     parser.add_argument("--transpose", type=float, default=0.0, help="fraction of crops transposed")
     parser.add_argument("--crop", type=int, default=CROP, help="training crop size (a multiple of 16)")
     parser.add_argument("--feature-loss", type=float, default=1.0, help="weight of feature_match_loss")
+    parser.add_argument("--region-loss", type=float, default=0.0, help="weight of region_bias_loss")
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--val-every", type=int, default=200, help="steps between validations")
     parser.add_argument("--threads", type=int, default=1)
@@ -266,7 +278,11 @@ def main() -> None:
         ta = torch.from_numpy(np.ascontiguousarray(a[:, None]))
         tb = torch.from_numpy(np.ascontiguousarray(b[:, None]))
         tflow = torch.from_numpy(flow.transpose(0, 3, 1, 2).copy())
-        loss = sequence_loss(model(ta, tb, iters=args.iters), tflow, torch.from_numpy(w))
+        preds = model(ta, tb, iters=args.iters)
+        tw = torch.from_numpy(w)
+        loss = sequence_loss(preds, tflow, tw)
+        if args.region_loss > 0:
+            loss = loss + args.region_loss * region_bias_loss(preds[-1], tflow, (tw > 1).float())
         if args.feature_loss > 0:
             loss = loss + args.feature_loss * feature_match_loss(model, ta, tb, tflow)
         opt.zero_grad()
