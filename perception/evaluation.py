@@ -260,13 +260,7 @@ def eval_flow(
                 }
             )
             for m, f in flows.items():
-                tracker = DisplacementTracker(f, seq.spacing_m)
-                est = [np.zeros(2)]
-                for i, (image, mask) in enumerate(zip(seq.images, masks, strict=True)):
-                    step = tracker.update(image, mask, int(seq.stamps_ns[i]))
-                    if step is not None:
-                        est.append(step.total_m)
-                est = np.array(est)
+                est = _track(DisplacementTracker(f, seq.spacing_m), seq, masks)
                 tracking[m].append(_tracking_error(est, seq.true_disp_m))
                 sequences[-1][f"{m}_displacement_mm"] = np.round(est[-1] * 1e3, 3).tolist()
                 sequences[-1][f"{m}_error_final_mm"] = round(tracking[m][-1]["final_mm"], 3)
@@ -300,18 +294,33 @@ def _mean_tracking_error(errors: list[dict[str, float]]) -> dict[str, float]:
     }
 
 
-def _true_flow_track(seq: simdata.TrackingSequence, masks: list[np.ndarray]) -> np.ndarray:
-    """The tracker's integration (region of the earlier frame's mask, median flow) over true flow."""
-    from spinemotion.perception.flow.tracker import region_displacement, region_of
+def _track(tracker: DisplacementTracker, seq: simdata.TrackingSequence, masks: list) -> np.ndarray:
+    """(T, 2) integrated displacement over the sequence, zero at its first frame."""
+    est = [np.zeros(2)]
+    for i, (image, mask) in enumerate(zip(seq.images, masks, strict=True)):
+        step = tracker.update(image, mask, int(seq.stamps_ns[i]))
+        if step is not None:
+            est.append(step.total_m)
+    return np.array(est)
 
-    spacing = np.asarray(seq.spacing_m)
-    total, out = np.zeros(2), [np.zeros(2)]
-    for flow, mask in zip(seq.true_flows, masks[:-1], strict=True):
-        found = region_displacement(flow.astype(np.float32), region_of(mask, seq.spacing_m))
-        if found is not None:
-            total = total + found[0] * spacing
-        out.append(total)
-    return np.array(out)
+
+class _TrueFlowReplay:
+    """Hands the tracker each pair's true flow in turn, in place of a flow method (a scorer's
+    reference: the tracker is the same, only the flow is perfect)."""
+
+    method = "true_flow"
+
+    def __init__(self, flows: np.ndarray) -> None:
+        self._flows = iter(flows)
+
+    def flow(self, previous: np.ndarray, current: np.ndarray) -> np.ndarray:
+        return next(self._flows).astype(np.float32)
+
+
+def _true_flow_track(seq: simdata.TrackingSequence, masks: list) -> np.ndarray:
+    """The tracker over the sequence's true flows. Uncropped, so every pair asks for its flow."""
+    tracker = DisplacementTracker(_TrueFlowReplay(seq.true_flows), seq.spacing_m, crop_margin_px=None)
+    return _track(tracker, seq, masks)
 
 
 def _near_bone(label: np.ndarray) -> np.ndarray:
