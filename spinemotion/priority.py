@@ -4,6 +4,13 @@ The live-tracking path (grabber -> perception -> fusion) has a deadline per fram
 other work (the mock rig's emulators, other jobs) the fair scheduler gives it a fair share, not what
 it needs when it needs it. A lower nice value asks the kernel to run it first. Lowering nice needs
 CAP_SYS_NICE: without it the node runs at its normal priority and says so (never fails).
+
+With the kernel's autogroup scheduling on (`/proc/sys/kernel/sched_autogroup_enabled`, the default of
+most desktop distributions), nice only orders threads of one session: the launcher starts each node
+in a session of its own, so every node is an equal-weight group and a node's nice alone changes
+nothing between nodes (measured: two CPU-bound processes, nice -10 and 0 in their own sessions on one
+core, 2.07 s and 2.06 s of CPU in 4 s). A node that leads its session therefore also gives its
+autogroup the same nice (`/proc/self/autogroup`, sched(7)): then -10 against 0 gets 3.68 s to 0.46 s.
 """
 
 from __future__ import annotations
@@ -11,10 +18,13 @@ from __future__ import annotations
 import logging
 import os
 import threading
+from pathlib import Path
 
 from spinemotion.config import RigConfig
 
 log = logging.getLogger(__name__)
+
+AUTOGROUP = Path("/proc/self/autogroup")
 
 
 def apply_node_nice(config: RigConfig, name: str) -> str:
@@ -32,8 +42,25 @@ def apply_node_nice(config: RigConfig, name: str) -> str:
     except (PermissionError, OSError) as err:
         log.warning("%s: nice %d not permitted (%s); running at nice %d", name, wanted, err, os.nice(0))
         return f"nice {wanted}: not permitted"
-    log.info("%s: running at nice %d", name, got)
-    return f"nice {got}"
+    note = f"nice {got}" + set_session_nice(wanted)
+    log.info("%s: running at %s", name, note)
+    return note
+
+
+def set_session_nice(wanted: int, autogroup: Path = AUTOGROUP) -> str:
+    """Gives this process's autogroup nice `wanted` when the process leads its own session (a node the
+    launcher started); a node run from a shell leaves the shell's session alone. Returns a note for
+    the log: '' where there is no autogroup, else what was done."""
+    if not autogroup.exists():
+        return ""  # not Linux, or a kernel without autogroups: nice alone is what counts
+    if os.getsid(0) != os.getpid():
+        return ", session not its own (autogroup left alone)"
+    try:
+        autogroup.write_text(str(wanted))
+    except OSError as err:  # EACCES: lowering it needs CAP_SYS_NICE, as nice does
+        log.warning("autogroup nice %d not permitted (%s): other nodes share the CPU equally", wanted, err)
+        return f", autogroup nice {wanted} not permitted"
+    return f", autogroup nice {autogroup.read_text().split()[-1]}"  # '/autogroup-283 nice -5'
 
 
 def lower_this_thread(by: int) -> str:
