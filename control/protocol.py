@@ -48,6 +48,8 @@ from spinemotion.msgs import (
 log = logging.getLogger(__name__)
 
 COMMANDING_ACTIVE = 4
+# robot/state comes at 20-100 Hz while FRI commands; this long without one, the robot is not live
+ROBOT_STATE_STALE_S = 1.0
 
 
 class ScanError(SpinemotionError):
@@ -233,7 +235,11 @@ class RobotLink:
             self.trips.append(msg)
 
     def commanding(self) -> bool:
-        return self.state is not None and self.state.session_state == COMMANDING_ACTIVE
+        """COMMANDING_ACTIVE on a fresh robot/state. A robot node whose FRI loop has ended (the link
+        lost) publishes no more states, and its last one still says commanding: a soak's unattended
+        operator took that for a live robot and re-armed live tracking 31 times without a reset."""
+        return (self.state is not None and self.state.session_state == COMMANDING_ACTIVE
+                and self.state_age_s() <= ROBOT_STATE_STALE_S)
 
     def call(self, verb: str, request: object, timeout_s: float = 10.0) -> CommandReply:
         try:

@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from spinemotion.control.protocol import (
+    ROBOT_STATE_STALE_S,
     ScanContext,
     ScanError,
     bend_request,
@@ -24,9 +25,6 @@ from spinemotion.control.protocol import (
 from spinemotion.errors import BusError, ConfigError, DeviceTimeoutError, SpinemotionError
 from spinemotion.geometry import inv
 from spinemotion.msgs import CommandReply, SimpleRequest
-
-# robot/state comes at 20-100 Hz while FRI commands; this long without one, the hold is over
-ROBOT_STATE_STALE_S = 1.0
 
 OPTIONAL_NODES = {
     "us": "no ultrasound frames: sweeps record nothing to compound",

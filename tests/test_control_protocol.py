@@ -30,7 +30,7 @@ from spinemotion.mock_hw.kuka.process import EmulatorOptions, EmulatorProcess
 from spinemotion.mock_hw.phantom import phantom_from_config
 from spinemotion.mock_hw.phantom_node import run as run_phantom
 from spinemotion.msgs import CommandReply, RobotState, ScanState, SimpleRequest
-from spinemotion.node import NodeThread
+from spinemotion.node import NodeThread, wait_for
 
 R_P_C = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # CBCT axes in the phantom frame
 # The arm starts 4 cm above the phantom's top instead of the home pose (the approach is then short).
@@ -219,3 +219,45 @@ def test_the_live_tracking_hold_ends_when_the_robot_trips_or_falls_silent(rig_co
         assert "tripped" in str(ended.value) and "101 ms" in ended.value.trip_reason
     else:
         assert "no robot/state" in str(ended.value)
+
+
+def test_a_robot_whose_states_stopped_at_commanding_is_reset_before_the_next_step(rig_config, tmp_path):
+    """A robot node whose FRI loop ended publishes no more robot/state, and its last one says
+    COMMANDING_ACTIVE: the unattended operator must see a robot that is not live and reset it (a soak
+    re-armed live tracking 31 times against such a robot without a reset)."""
+    from spinemotion.control.demo import EnsureCommanding
+    from spinemotion.control.protocol import Reporter, RobotLink, RunControl, ScanContext
+
+    with Bus.from_config(rig_config, "control") as bus, Bus.from_config(rig_config, "robot") as robot_bus:
+        state = robot_bus.publisher("state", RobotState)
+        resets: list[str] = []
+        live = threading.Event()
+
+        def reset(request: SimpleRequest) -> CommandReply:
+            resets.append(request.reason)
+            live.set()
+            return CommandReply(stamp_ns=time.time_ns(), accepted=True, done=True)
+
+        robot_bus.serve("reset", SimpleRequest, CommandReply, reset)
+        link = RobotLink(bus)
+        ctx = ScanContext(rig_config, bus, link, Reporter(lambda _m: None), RunControl(), tmp_path)
+
+        done = threading.Event()
+
+        def robot() -> None:  # commanding at 20 Hz for 0.5 s, silent until reset, then commanding again
+            started = time.monotonic()
+            while not done.wait(0.05):
+                if time.monotonic() - started < 0.5 or live.is_set():
+                    state.put(RobotState(stamp_ns=time.time_ns(), controller="idle", session_state=4))
+
+        publisher = threading.Thread(target=robot, daemon=True)
+        publisher.start()
+        try:
+            assert wait_for(lambda: link.state is not None, 5.0)
+            time.sleep(1.5)  # the loop has "ended": the last state is stale
+            assert link.state.session_state == 4 and not link.commanding()
+            EnsureCommanding("live_tracking").run(ctx)
+            assert resets == ["demo: before live_tracking"] and link.commanding()
+        finally:
+            done.set()
+            publisher.join()
