@@ -337,9 +337,11 @@ def live_figures(meter: LiveMeter, window: tuple[int, int] | None) -> dict:
     else:
         out["fri_late_fraction"] = out["fri_lost_fraction"] = None
     out["per_minute"] = per_minute(poses, frames)
-    # the most the recorder's writer ever had waiting (a starved writer's queue is held memory)
+    # the most the recorder's writer ever had waiting (a starved writer's queue is held memory), and
+    # how often a drained backlog's heap was handed back
     recorder = [c for _, _, c in meter.health.get("recorder", []) if "max_queued_kb" in c]
     out["recorder_max_queued_kb"] = recorder[-1]["max_queued_kb"] if recorder else None
+    out["recorder_heap_trims"] = recorder[-1].get("heap_trims") if recorder else None
     return out
 
 

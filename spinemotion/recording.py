@@ -10,6 +10,7 @@ most the chunk it was filling.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import errno
 import logging
 import queue
@@ -42,6 +43,8 @@ CHUNK_SIZE = 1024 * 1024
 # VM; its queue depth was not measured then: health now has `queued_kb` and `max_queued_kb`.)
 MAX_QUEUE_BYTES = 16 * 1024 * 1024
 FOXGLOVE_TOPIC = "/foxglove"
+# A backlog this big that has drained is handed back to the OS (`release_freed_heap`)
+TRIM_AFTER_BYTES = 2 * 1024 * 1024
 
 
 class RecordingError(SpinemotionError):
@@ -62,6 +65,30 @@ def unused_path(path: Path) -> Path:
         n += 1
         candidate = path.with_name(f"{path.stem}-{n}{path.suffix}")
     return candidate
+
+
+def _glibc_malloc_trim() -> Callable[[int], int] | None:
+    try:
+        return ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):  # not glibc (musl, macOS): nothing to call
+        return None
+
+
+_MALLOC_TRIM = _glibc_malloc_trim()
+
+
+def release_freed_heap() -> bool:
+    """Returns the heap's free pages to the OS (glibc `malloc_trim(0)`); False where there is no such call.
+
+    A drained backlog's payloads are freed, but glibc keeps the pages in its arenas (Zenoh's callback
+    threads allocate them in arenas of their own): a 14 MB backlog that had drained still counted
+    13.3 MB of RssAnon, 0.1 MB after the trim (measured). A soak's recorder grew 25.6 MB that way,
+    its queue's high-water mark 14 MB.
+    """
+    if _MALLOC_TRIM is None:
+        return False
+    _MALLOC_TRIM(0)
+    return True
 
 
 class _WriteThrough:
@@ -227,6 +254,8 @@ class Recorder:
         self.max_queue_bytes = max_queue_bytes
         self.queued_bytes = 0        # payload bytes waiting for the writer thread
         self.max_queued_bytes = 0    # the most that ever waited
+        self._backlog_bytes = 0      # the most that waited since the heap was last trimmed
+        self.heap_trims = 0
         self._bytes_lock = threading.Lock()
         self.dropped = 0             # the queue was full (the writer slower than the bus)
         self.write_errors = 0
@@ -252,6 +281,7 @@ class Recorder:
                 return
             self.queued_bytes += size
             self.max_queued_bytes = max(self.max_queued_bytes, self.queued_bytes)
+            self._backlog_bytes = max(self._backlog_bytes, self.queued_bytes)
 
     def _drain(self) -> None:
         while (sample := self._queue.get()) is not None:
@@ -266,6 +296,9 @@ class Recorder:
                     self._write_view(sample)
             except (OSError, ValueError) as err:
                 self._failed(err)
+            if self._backlog_bytes >= TRIM_AFTER_BYTES and self._queue.empty():
+                self._backlog_bytes = 0
+                self.heap_trims += release_freed_heap()
 
     def _failed(self, err: Exception) -> None:
         """The first failed write ends the recording: a chunk torn by a full disk cannot be continued
@@ -282,7 +315,7 @@ class Recorder:
         return {"recorded": self.sink.messages, "dropped": self.dropped, "write_errors": self.write_errors,
                 "dropped_after_error": self.dropped_after_error, "view_errors": self.view_errors,
                 "queued": self._queue.qsize(), "queued_kb": self.queued_bytes // 1024,
-                "max_queued_kb": self.max_queued_bytes // 1024}
+                "max_queued_kb": self.max_queued_bytes // 1024, "heap_trims": self.heap_trims}
 
     def _write_view(self, sample: RawSample) -> None:
         try:

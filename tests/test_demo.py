@@ -99,7 +99,7 @@ def test_short_soak_measures_memory_fri_drops_and_latency(demo, tmp_path: Path) 
     assert soak["tracking_hz"] > 1 and soak["per_minute"] and soak["per_minute"][0]["latency_p99_ms"] > 0
     assert 0 < soak["per_minute"][0]["error_median_mm"] < 10, soak["per_minute"]  # scored by the truth
     assert soak["frame_to_pose_latency_p99_ms"] > 0 and soak["graph_stop_s"] < 10
-    assert set(soak["recorder"]) == {"recorded", "dropped", "max_queued_kb"}, soak["recorder"]
+    assert set(soak["recorder"]) == {"recorded", "dropped", "max_queued_kb", "heap_trims"}, soak["recorder"]
     assert not {n: c for n, c in soak["exit_codes"].items() if c != 0}, soak["exit_codes"]
 
 

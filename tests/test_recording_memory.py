@@ -6,6 +6,7 @@ import gc
 import tracemalloc
 from pathlib import Path
 
+import pytest
 from mcap.reader import make_reader
 
 from spinemotion import recording
@@ -66,3 +67,71 @@ def test_memory_kept_per_chunk_is_about_its_index_record(tmp_path):
     sink.close()
     chunks = chunk_count(sink.path) * 1500 / 1550
     assert grown / chunks < 600, f"{grown / chunks:.0f} bytes kept per chunk"
+
+
+BACKLOG_CHILD = """
+import sys, threading, time
+from pathlib import Path
+from spinemotion import recording
+from spinemotion.bus import Bus
+from spinemotion.config import RigConfig, ZenohSettings
+from spinemotion.memtrace import anon_bytes
+from spinemotion.msgs import UsFrame
+
+trim = sys.argv[3] == "trim"
+if not trim:
+    recording.release_freed_heap = lambda: False
+config = RigConfig(rig=sys.argv[1], zenoh=ZenohSettings(hub=sys.argv[2]))
+def frame(i):
+    return UsFrame(stamp_ns=time.time_ns(), frame_counter=i, width=256, height=256,
+                   data=bytes([i % 251]) * 65536)
+with Bus.from_config(config, "recorder") as rec_bus, Bus.from_config(config, "src") as src:
+    recorder = recording.Recorder(rec_bus, Path(sys.argv[4]), foxglove=False)
+    pub = src.publisher("frame", UsFrame, node="us")
+    time.sleep(0.4)
+    for i in range(20):  # warm-up: the bus's and the writer's own buffers
+        pub.put(frame(i)); time.sleep(0.01)
+    time.sleep(1.0)
+    before = anon_bytes()
+    held, write = threading.Event(), recorder.sink.write
+    recorder.sink.write = lambda sample, publish_ns=None: (held.wait(), write(sample, publish_ns))
+    for i in range(150):  # ~10 MB waits for a writer starved of CPU
+        pub.put(frame(i)); time.sleep(0.005)
+    time.sleep(0.5)
+    queued_mb = recorder.queued_bytes / 2**20
+    held.set()
+    deadline = time.monotonic() + 20
+    while (recorder.queued_bytes or recorder.sink.messages < 170) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    print(queued_mb, (anon_bytes() - before) / 2**20, recorder.heap_trims, recorder.dropped)
+    recorder.close()
+"""
+
+
+def backlog_growth(tmp_path: Path, trim: str) -> list[float]:
+    import subprocess
+    import sys
+    import uuid
+
+    from spinemotion.bus import free_port
+
+    out = subprocess.run([sys.executable, "-c", BACKLOG_CHILD, f"t{uuid.uuid4().hex[:8]}",
+                          f"tcp/127.0.0.1:{free_port()}", trim, str(tmp_path / f"{trim}.mcap")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return [float(v) for v in out.stdout.split()]
+
+
+def test_a_drained_backlog_is_handed_back_to_the_os(tmp_path):
+    """A writer starved of CPU lets ~10 MB of frames wait; once it has written them, the recorder's
+    RssAnon is back near where it was (glibc kept the freed pages: a soak's recorder grew 25.6 MB)."""
+    import platform
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("malloc_trim is glibc's")
+    queued_mb, grown_mb, trims, dropped = backlog_growth(tmp_path, "trim")
+    assert queued_mb > 8 and dropped == 0 and trims >= 1
+    assert grown_mb < 0.45 * queued_mb, (queued_mb, grown_mb)  # measured 2.5 of 9.3 MB: the open chunk, Zenoh
+    kept_mb = backlog_growth(tmp_path, "keep")[1]  # the same backlog without the trim: held
+    assert kept_mb > 0.8 * queued_mb, (queued_mb, kept_mb)  # measured 12.6 MB
