@@ -15,6 +15,9 @@ nodes:
   # device emulators (mock_hw) and the drivers that talk to them over the real protocols
   - name: mock_phantom           # owns the phantom's bend (sim/phantom, sim/cmd/bend)
   - name: mock_kuka              # KUKA controller: FRI on UDP, Sunrise channel on TCP, arm + gelatin contact
+    # ticks of 2.5 ms (two per 5 ms FRI period), the arm integrated at 0.83 ms, sim/probe at 200 Hz:
+    # 1 ms ticks took ~40 % of a core of the two a CI machine has (a real controller: 1 ms)
+    args: {tick_s: 0.0025, substeps: 3, probe_publish_every: 2}
   - name: robot                  # the FRI client's 1 kHz loop, robot/state, robot/cmd/*
   - name: mock_us                # US machine: MJPEG on us.url's port, OpenIGTLink on igtl_port
     args: {source: bmode, igtl_port: 18944, screen_size: [640, 480]}

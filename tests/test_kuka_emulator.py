@@ -124,3 +124,41 @@ def test_quality_follows_the_share_of_missed_answers() -> None:
     assert quality_of(0.04) == Quality.GOOD   # a few per cent lost keeps commanding alive
     assert quality_of(0.2) == Quality.FAIR
     assert quality_of(0.9) == Quality.POOR
+
+
+def _pressing(model: LbrModel, tick_s: float, substeps: int) -> np.ndarray:
+    """Contact force every 5 ms (the mock rig's FRI period) while the command presses 6 mm into
+    gelatin over 0.5 s and holds, with the command stepped on every tick."""
+    z = model.fk(HOME_Q, PROBE)[2, 3]
+    plane = PlaneSurface(np.array([0.0, 0.0, z + 0.002]), np.array([0.0, 0.0, 1.0]))
+    arm = _arm(model, GelatinContact(plane, 2000.0, 30.0), substeps=substeps)
+    J = model.jacobian(HOME_Q, PROBE)
+    dq_down = np.linalg.pinv(J[:3]) @ np.array([0.0, 0.0, -0.006])
+    ticks, every = round(1.0 / tick_s), round(0.005 / tick_s)
+    forces = []
+    for k in range(1, ticks + 1):
+        arm.step(HOME_Q + dq_down * min(1.0, k * tick_s / 0.5), tick_s)
+        if k % every == 0:
+            forces.append(arm.force_R[2])
+    return np.array(forces)
+
+
+def test_the_mock_rigs_coarser_tick_presses_as_the_controllers_1_ms_tick(model: LbrModel) -> None:
+    """configs/mock.yaml runs the emulator at 2.5 ms ticks with 3 substeps (CPU); the contact force
+    at every FRI period must stay what 1 ms ticks give."""
+    fine, coarse = _pressing(model, 0.001, 2), _pressing(model, 0.0025, 3)
+    assert fine.shape == coarse.shape and fine[-1] > 5.0  # pressed: ~2000 N/m over ~4 mm
+    assert np.abs(coarse - fine).max() < 0.01 * fine.max()
+
+
+def test_a_send_period_that_is_not_a_whole_number_of_ticks_is_refused() -> None:
+    from spinemotion.errors import CommandRejected
+    from spinemotion.mock_hw.kuka.controller import FriControllerEmulator
+
+    emulator = FriControllerEmulator(tick_s=0.0025)
+    try:
+        with pytest.raises(CommandRejected, match="not a whole number"):
+            emulator.open_session(("127.0.0.1", 30299), send_period_ms=1)
+        emulator.open_session(("127.0.0.1", 30299), send_period_ms=5)
+    finally:
+        emulator.close()

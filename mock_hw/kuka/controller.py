@@ -205,6 +205,10 @@ class FriControllerEmulator:
             raise CommandRejected("fri_start", f"send period {send_period_ms} ms outside 1..100 ms")
         if receive_multiplier < 1:
             raise CommandRejected("fri_start", f"receive multiplier {receive_multiplier} must be >= 1")
+        ticks = send_period_ms * 1e-3 / self.tick_s
+        if abs(ticks - round(ticks)) > 1e-6:  # the controller sends on its ticks
+            raise CommandRejected("fri_start", f"send period {send_period_ms} ms is not a whole number of "
+                                               f"the emulator's {self.tick_s * 1e3:g} ms ticks")
         with self.lock:
             if self.session_state != SessionState.IDLE:
                 raise CommandRejected("fri_start",

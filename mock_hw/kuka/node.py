@@ -5,7 +5,10 @@ application opens a session) and the Sunrise channel on `robot.controller_host:s
 shares the true probe state on `sim/probe` (250 Hz). The gelatin contact is the phantom's surface,
 built in the background (the phantom takes seconds to make); node args may instead give a flat
 `plane_z` (m in R). Node args also set contact stiffness/damping, torque noise, the controller's
-quality averaging (`quality_time_constant_s`) and FRI faults (`faults: {monitor_loss: 0.02, ...}`).
+quality averaging (`quality_time_constant_s`) and FRI faults (`faults: {monitor_loss: 0.02, ...}`),
+and the emulator's own tick (`tick_s`, default 1 ms as the controller's; `substeps` of the arm's
+integration per tick, `probe_publish_every` ticks for `sim/probe`, ~250 Hz by default). The FRI send
+period must be a whole number of ticks.
 """
 
 from __future__ import annotations
@@ -83,6 +86,9 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     stiffness = float(args.get("contact_stiffness", 2000.0))
     damping = float(args.get("contact_damping", 30.0))
     params = ArmParams(torque_noise_nm=float(args.get("torque_noise_nm", 0.03)))
+    params.substeps = int(args.get("substeps", params.substeps))
+    tick_s = float(args.get("tick_s", 0.001))
+    probe_every = int(args.get("probe_publish_every", max(1, round(0.004 / tick_s))))  # sim/probe ~250 Hz
     arm = ImpedanceArm(model, np.array(args.get("q0", HOME_Q), dtype=float), params, seed=config.phantom.seed)
     if "plane_z" in args:
         surface = PlaneSurface(np.array([0.0, 0.0, float(args["plane_z"])]), np.array([0.0, 0.0, 1.0]))
@@ -94,6 +100,7 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
         world = BusWorld(runtime.bus)
         emulator = FriControllerEmulator(
             arm, model, host=rc.controller_host, world=world, faults=faults, seed=config.phantom.seed,
+            tick_s=tick_s, probe_publish_every=probe_every,
             quality_time_constant_s=float(args.get("quality_time_constant_s", QUALITY_TIME_CONSTANT_S)))
         server = SunriseServer(emulator, rc.controller_host, rc.sunrise_port).start()
         if "plane_z" not in args:
