@@ -82,8 +82,9 @@ def release_freed_heap() -> bool:
 
     A drained backlog's payloads are freed, but glibc keeps the pages in its arenas (Zenoh's callback
     threads allocate them in arenas of their own): a 14 MB backlog that had drained still counted
-    13.3 MB of RssAnon, 0.1 MB after the trim (measured). A soak's recorder grew 25.6 MB that way,
-    its queue's high-water mark 14 MB.
+    13.3 MB of RssAnon, 0.1 MB after the trim (measured). In 30-minute soaks the recorder's RssAnon
+    grew 28.5 MB with its queue at the 16 MB bound; with the trim, 3.3 MB (20 trims, the queue's
+    high-water mark 7.8 MB).
     """
     if _MALLOC_TRIM is None:
         return False

@@ -125,7 +125,7 @@ def backlog_growth(tmp_path: Path, trim: str) -> list[float]:
 
 def test_a_drained_backlog_is_handed_back_to_the_os(tmp_path):
     """A writer starved of CPU lets ~10 MB of frames wait; once it has written them, the recorder's
-    RssAnon is back near where it was (glibc kept the freed pages: a soak's recorder grew 25.6 MB)."""
+    RssAnon is back near where it was (glibc kept the freed pages: a soak's recorder grew 28.5 MB)."""
     import platform
 
     if platform.libc_ver()[0] != "glibc":
