@@ -31,7 +31,8 @@ from spinemotion.mock_hw.kuka.sunrise_server import SunriseServer
 
 @pytest.fixture
 def robot() -> Iterator[tuple[FriControllerEmulator, SunriseServer]]:
-    with FriControllerEmulator(tick_s=0.002) as emulator, SunriseServer(emulator) as server:
+    # 2.5 ms ticks: cheap, and the 5 ms send periods below are two of them
+    with FriControllerEmulator(tick_s=0.0025) as emulator, SunriseServer(emulator) as server:
         yield emulator, server
 
 
