@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 from pathlib import Path
 
 from spinemotion.config import RigConfig
@@ -56,11 +57,33 @@ def set_session_nice(wanted: int, autogroup: Path = AUTOGROUP) -> str:
     if os.getsid(0) != os.getpid():
         return ", session not its own (autogroup left alone)"
     try:
-        autogroup.write_text(str(wanted))
+        write_autogroup_nice(autogroup, wanted)
     except OSError as err:  # EACCES: lowering it needs CAP_SYS_NICE, as nice does
         log.warning("autogroup nice %d not permitted (%s): other nodes share the CPU equally", wanted, err)
         return f", autogroup nice {wanted} not permitted"
-    return f", autogroup nice {autogroup.read_text().split()[-1]}"  # '/autogroup-283 nice -5'
+    return f", autogroup nice {autogroup_nice(autogroup)}"
+
+
+def write_autogroup_nice(autogroup: Path, wanted: int, tries: int = 10) -> None:
+    """Writes the autogroup's nice. Without CAP_SYS_ADMIN the kernel takes one such write per 100 ms
+    from the whole system and answers EAGAIN to the rest: the launcher starts the live path's nodes
+    together, so a refused write waits its turn."""
+    for attempt in range(tries):
+        try:
+            autogroup.write_text(str(wanted))
+            return
+        except BlockingIOError:
+            if attempt == tries - 1:
+                raise
+            time.sleep(0.11)
+
+
+def autogroup_nice(autogroup: Path = AUTOGROUP) -> int | None:
+    """This process's autogroup nice ('/autogroup-283 nice -5'), or None where it has none: the file
+    reads empty in the kernel's default group, which every process shares that no session leader
+    since boot started (a container's processes, CI's), and where nice alone orders them."""
+    fields = autogroup.read_text().split() if autogroup.exists() else []
+    return int(fields[-1]) if len(fields) == 3 and fields[1] == "nice" else None
 
 
 def lower_this_thread(by: int) -> str:

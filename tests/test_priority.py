@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from spinemotion.config import NodeSpec, RigConfig
-from spinemotion.priority import apply_node_nice, lower_this_thread
+from spinemotion.priority import apply_node_nice, autogroup_nice, lower_this_thread
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "getpriority"), reason="per-thread nice is Linux's")
 
@@ -56,26 +56,36 @@ def test_node_nice_from_the_config_and_a_bad_value_is_named(monkeypatch):
 AUTOGROUP_NICE = """
 import os, sys
 from spinemotion.config import NodeSpec, RigConfig
-from spinemotion.priority import apply_node_nice
+from spinemotion.priority import apply_node_nice, autogroup_nice
 config = RigConfig()
 config.nodes = [NodeSpec(name="perception", args={"nice": int(sys.argv[1])})]
 print(apply_node_nice(config, "perception"))
-print(open("/proc/self/autogroup").read().split()[-1])
+print(autogroup_nice())
 """
 
 
-def autogroup_child(nice: int, own_session: bool) -> tuple[str, int]:
+def autogroup_child(nice: int, own_session: bool) -> tuple[str, int | None]:
     out = subprocess.run([sys.executable, "-c", AUTOGROUP_NICE, str(nice)], capture_output=True, text=True,
                          check=True, timeout=60, start_new_session=own_session).stdout.split("\n")
-    return out[0], int(out[1])
+    return out[0], None if out[1] == "None" else int(out[1])
+
+
+def test_the_autogroup_nice_is_read_and_the_kernels_default_group_has_none(tmp_path):
+    file = tmp_path / "autogroup"
+    file.write_text("/autogroup-283 nice -5\n")
+    assert autogroup_nice(file) == -5
+    file.write_text("")  # the default group (a container, CI): the kernel shows nothing
+    assert autogroup_nice(file) is None
+    assert autogroup_nice(tmp_path / "absent") is None
 
 
 @pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="a kernel without autogroups")
 def test_a_node_leading_its_session_gives_its_autogroup_the_nice_and_one_run_from_a_shell_does_not():
     """With autogroups, nice orders only a session's own threads; the launcher starts each node in a
-    session of its own, so the node's nice must reach its autogroup to count against other nodes."""
-    here = int(Path("/proc/self/autogroup").read_text().split()[-1])
-    wanted = min(here + 3, 19)  # raising needs no privilege
+    session of its own, so the node's nice must reach its autogroup to count against other nodes.
+    This test may run in the kernel's default group (no autogroup nice), as CI's container does."""
+    here = autogroup_nice()
+    wanted = min((here or 0) + 3, 19)  # raising needs no privilege; a new session's group starts at 0
     note, group = autogroup_child(wanted, own_session=True)
     assert group == wanted and note.endswith(f"autogroup nice {wanted}"), note
     note, group = autogroup_child(wanted, own_session=False)
