@@ -319,7 +319,9 @@ class _TrueFlowReplay:
 
 def _true_flow_track(seq: simdata.TrackingSequence, masks: list) -> np.ndarray:
     """The tracker over the sequence's true flows. Uncropped, so every pair asks for its flow."""
-    tracker = DisplacementTracker(_TrueFlowReplay(seq.true_flows), seq.spacing_m, crop_margin_px=None)
+    tracker = DisplacementTracker(
+        _TrueFlowReplay(seq.true_flows), seq.spacing_m, crop_margin_px=None, anchor_search_m=None
+    )
     return _track(tracker, seq, masks)
 
 

@@ -117,6 +117,7 @@ class PerceptionPipeline:
             "sweep_frames": 0,
             "track_steps": 0,
             "track_invalid": 0,
+            "track_reanchors": 0,
             "stale_poses": 0,
             "segmentations_adopted": 0,
             "segmentations_stale": 0,
@@ -286,6 +287,7 @@ class PerceptionPipeline:
         if step is not None:
             self.counters["track_steps"] += 1
             self.counters["track_invalid"] += int(not step.valid)
+            self.counters["track_reanchors"] += int(step.anchored)
             self._carry_px += step.step_m / np.asarray(spacing_m, dtype=float)
         total_px = self.tracker.total_m / np.asarray(spacing_m, dtype=float)
         self._totals_px[int(stamp_ns)] = total_px

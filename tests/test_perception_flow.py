@@ -116,3 +116,35 @@ def test_tracker_integrates_the_bone_region_motion_in_metres():
     step = tracker.update(shifted(tex, 9.0, 0.0), np.zeros_like(mask), 6)
     step = tracker.update(shifted(tex, 10.5, 0.0), mask, 7)
     assert not step.valid and tracker.invalid_steps == 1
+
+
+class BiasedFlow:
+    """DIS plus a constant error per pair: what a sum of steps keeps and a direct measurement does not."""
+
+    method = "dis_biased"
+
+    def __init__(self, bias_px: float) -> None:
+        self.dis, self.bias_px = DisFlow(), bias_px
+
+    def flow(self, previous: np.ndarray, current: np.ndarray) -> np.ndarray:
+        out = self.dis.flow(previous, current)
+        out[..., 0] += self.bias_px
+        return out
+
+
+def test_the_sum_sheds_its_drift_each_time_the_bone_returns_to_the_first_frame():
+    rng = np.random.default_rng(3)
+    tex = speckle(rng)
+    spacing = (0.15e-3, 0.27e-3)
+    mask = np.zeros((256, 256), bool)
+    mask[120:123, 60:200] = True
+    swing = [*range(0, 12), *range(12, 0, -1)] * 3 + [0]  # 0 -> 12 px -> 0, three times
+    totals = {}
+    for search in (None, 2.0e-3):
+        tracker = DisplacementTracker(BiasedFlow(0.3), spacing, anchor_search_m=search)
+        for i, x in enumerate(swing):
+            tracker.update(shifted(tex, float(x), 0.0), mask, i)
+        totals[search] = (tracker.total_m[0] / spacing[0], tracker.reanchors)
+    assert totals[None] == (pytest.approx(0.3 * (len(swing) - 1), abs=0.5), 0)  # 21.6 px of drift
+    back_px, reanchors = totals[2.0e-3]
+    assert abs(back_px) < 0.5 and reanchors >= 3  # once a cycle at least; the anchor's own bias only

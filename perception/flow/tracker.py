@@ -6,6 +6,13 @@ The region is the vertebra's segmented bone surface in the earlier frame of the 
 small band (the echo and the tissue right above it move with the bone; the shadow below carries no
 texture to follow). The median ignores the part of the region whose flow is wrong (speckle
 decorrelation, a spurious echo); a pair with too few region pixels adds nothing and is flagged.
+
+A sum of per-pair steps drifts: each step's small error stays in it (0.4-0.5 mm per 6 s bend cycle
+with DIS on the mock rig, 0.10 -> 2.12 mm of pose error over a 30-minute hold). The tracker keeps its
+first frame as an anchor, and whenever the sum says the bone is back near it, it measures the flow
+from the anchor directly: within 0.5 mm of it DIS is good to ~0.02 mm, and that measurement replaces
+the sum. A bend that passes through where tracking began (a patient swinging through neutral) thus
+sheds the drift each time; one that never returns tracks as the plain sum does.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ class TrackStep:
     total_m: np.ndarray  # (2,) integrated since reset
     pixels: int  # flow vectors in the region
     valid: bool
+    anchored: bool = False  # the total was measured from the anchor, not summed
 
 
 def region_of(
@@ -67,12 +75,26 @@ def region_box(
     return out[0], out[1]
 
 
+@dataclass(frozen=True)
+class Anchor:
+    """The frame the sum is re-measured against: its image, its region and the total there."""
+
+    image: np.ndarray
+    region: np.ndarray
+    total_m: np.ndarray
+
+
 class DisplacementTracker:
     """Integrates the region's in-plane motion frame by frame; `update` per new frame.
 
     With `crop_margin_px`, the flow is computed on the region's bounding box widened by that margin
     only (the region is all the median reads): DIS then costs ~1 ms per pair instead of ~10 ms on a
     256x256 frame. The margin is well beyond one frame's motion (a few px at 30 Hz) and DIS's patch.
+
+    The anchor (module docstring) is tried while the sum is within `anchor_search_m` of it, which
+    allows for the drift since the last re-anchoring, and adopted when its own flow is within
+    `anchor_accept_m`, where that flow is far more accurate than the sum; `anchor_search_m=None`
+    turns it off. It costs one more flow per frame near the anchor.
     """
 
     def __init__(
@@ -81,37 +103,70 @@ class DisplacementTracker:
         spacing_m: tuple[float, float],
         min_pixels: int = 20,
         crop_margin_px: int | None = 24,
+        anchor_search_m: float | None = 2.0e-3,
+        anchor_accept_m: float = 0.5e-3,
     ) -> None:
         self.flow = flow
         self.spacing = np.asarray(spacing_m, dtype=float)
         self.min_pixels = int(min_pixels)
         self.crop_margin_px = crop_margin_px
+        self.anchor_search_m = anchor_search_m
+        self.anchor_accept_m = anchor_accept_m
         self.reset()
 
     def reset(self) -> None:
         self._previous: np.ndarray | None = None
         self._region: np.ndarray | None = None
+        self._anchor: Anchor | None = None
         self.total_m = np.zeros(2)
         self.invalid_steps = 0
+        self.reanchors = 0  # frames whose total came from the anchor's flow
 
     def update(self, image: np.ndarray, bone_mask: np.ndarray, stamp_ns: int) -> TrackStep | None:
         """Adds the pair (previous frame, this frame); None for the first frame after a reset."""
         previous, region = self._previous, self._region
         self._previous = image
         self._region = region_of(bone_mask, tuple(self.spacing))
+        anchoring = self.anchor_search_m is not None
+        if anchoring and self._anchor is None and self._region.sum() >= self.min_pixels:
+            self._anchor = Anchor(image, self._region, self.total_m.copy())  # the first frame with bone
         if previous is None:
             return None
         check_pair(previous, image)  # before cropping: a size mismatch is named, not cropped away
-        margin = self.crop_margin_px
-        box = (slice(None), slice(None)) if margin is None else region_box(region, margin)
-        found = None
-        if box is not None:
-            flow = self.flow.flow(np.ascontiguousarray(previous[box]), np.ascontiguousarray(image[box]))
-            found = region_displacement(flow, region[box], self.min_pixels)
+        found = self._displacement(previous, region, image)
         if found is None:
             self.invalid_steps += 1
             return TrackStep(stamp_ns, np.zeros(2), self.total_m.copy(), 0, False)
         step_px, pixels = found
-        step_m = step_px * self.spacing
-        self.total_m = self.total_m + step_m
-        return TrackStep(stamp_ns, step_m, self.total_m.copy(), pixels, True)
+        total_m = self.total_m + step_px * self.spacing
+        from_anchor = self._from_anchor(image, total_m)
+        if from_anchor is not None:
+            total_m = from_anchor
+            self.reanchors += 1
+        step_m, self.total_m = total_m - self.total_m, total_m
+        return TrackStep(stamp_ns, step_m, self.total_m.copy(), pixels, True, from_anchor is not None)
+
+    def _displacement(
+        self, earlier: np.ndarray, region: np.ndarray, image: np.ndarray
+    ) -> tuple[np.ndarray, int] | None:
+        """Median flow (px) of `region` of `earlier` into `image`; None where too few vectors."""
+        margin = self.crop_margin_px
+        box = (slice(None), slice(None)) if margin is None else region_box(region, margin)
+        if box is None:
+            return None
+        flow = self.flow.flow(np.ascontiguousarray(earlier[box]), np.ascontiguousarray(image[box]))
+        return region_displacement(flow, region[box], self.min_pixels)
+
+    def _from_anchor(self, image: np.ndarray, total_m: np.ndarray) -> np.ndarray | None:
+        """The total measured from the anchor, where the sum says the bone is near it and the anchor's
+        own flow agrees; else None (the sum stands)."""
+        anchor = self._anchor
+        if anchor is None or anchor.image is image:
+            return None
+        if np.linalg.norm(total_m - anchor.total_m) >= self.anchor_search_m:
+            return None
+        found = self._displacement(anchor.image, anchor.region, image)
+        if found is None:
+            return None
+        offset_m = found[0] * self.spacing
+        return anchor.total_m + offset_m if np.linalg.norm(offset_m) < self.anchor_accept_m else None
