@@ -71,3 +71,18 @@ def register(groups) -> None:
             from spinemotion.perception.figures import tracking_figure
 
             tracking_figure(figure)
+
+    @groups.eval.command("hold")
+    def eval_hold(
+        json_out: Path | None = typer.Option(None, "--json"),
+        swings: int = typer.Option(6, help="Swings from neutral to the bend and back."),
+        swing_s: float = typer.Option(6.0, help="Seconds per swing (the mock rig's hold: 6)."),
+        fraction: float = typer.Option(0.6, help="How far each swing bends, of the maximal bend."),
+        methods: str = typer.Option("dis", help="Flow methods, comma-separated: dis, raft."),
+    ) -> None:
+        """A long hold's drift: L1 tracked through repeated swings, with and without the tracker's anchor."""
+        from spinemotion.benchio import emit
+        from spinemotion.perception.evaluation import eval_hold as run
+
+        chosen = tuple(m.strip() for m in methods.split(",") if m.strip())
+        emit(run(swings=swings, swing_s=swing_s, max_fraction=fraction, methods=chosen), json_out)

@@ -282,6 +282,56 @@ def eval_flow(
     return out
 
 
+def eval_hold(
+    swings: int = 6,
+    swing_s: float = 6.0,
+    max_fraction: float = 0.6,
+    directions: tuple[str, ...] = ("left_lateral", "flexion"),
+    methods: tuple[str, ...] = ("dis",),
+    config: PerceptionConfig | None = None,
+) -> dict:
+    """A long hold's drift: the phantom swings from neutral to `max_fraction` of a bend and back,
+    `swings` times, while the probe holds on L1. Each method tracks it twice, with the tracker's
+    anchor (re-measured from the first frame near it) and as a plain sum, on the same frames and
+    masks; per swing, the error back at neutral (its last frame) and the RMS over it."""
+    config = config or PerceptionConfig()
+    flows = {m: get_flow(config, m) for m in methods}
+    seg = get_segmenter(config)
+    variants = {"anchored": {}, "summed": {"anchor_search_m": None}}
+    rows = []
+    for anatomy, seed in simdata.held_out_anatomies():
+        for direction in directions:
+            seq = simdata.tracking_sequence(
+                anatomy, seed, direction, duration_s=swing_s / 2, max_fraction=max_fraction,
+                data_seed=TEST_DATA_SEED, swings=swings,
+            )
+            masks = [seg.segment(im, seq.spacing_m).mask for im in seq.images]
+            peak = np.linalg.norm(seq.true_disp_m, axis=1).max()
+            row = {"anatomy": anatomy, "seed": seed, "direction": direction, "frames": len(seq.images),
+                   "peak_displacement_mm": round(float(peak * 1e3), 2)}
+            for m, f in flows.items():
+                for variant, kwargs in variants.items():
+                    tracker = DisplacementTracker(f, seq.spacing_m, **kwargs)
+                    err_m = np.linalg.norm(_track(tracker, seq, masks) - seq.true_disp_m, axis=1)
+                    row[f"{m}_{variant}"] = {**_per_swing(err_m, swings), "reanchors": tracker.reanchors}
+            rows.append(row)
+    mean = {}
+    for key in (f"{m}_{variant}" for m in methods for variant in variants):
+        last = [(r[key]["neutral_error_mm"][-1], r[key]["rms_mm"][-1]) for r in rows]
+        mean[key] = dict(zip(("last_neutral_error_mm", "last_swing_rms_mm"),
+                             np.round(np.mean(last, axis=0), 3).tolist(), strict=True))
+    return {"swings": swings, "swing_s": swing_s, "max_fraction": max_fraction, "mean": mean, "holds": rows}
+
+
+def _per_swing(err_m: np.ndarray, swings: int) -> dict[str, list[float]]:
+    """Per swing of a hold's error series: at its end (back at neutral) and its RMS, in mm."""
+    n = (len(err_m) - 1) // swings
+    ends = [err_m[(k + 1) * n] for k in range(swings)]
+    rms = [np.sqrt(np.mean(err_m[k * n : (k + 1) * n] ** 2)) for k in range(swings)]
+    return {"neutral_error_mm": np.round(np.array(ends) * 1e3, 3).tolist(),
+            "rms_mm": np.round(np.array(rms) * 1e3, 3).tolist()}
+
+
 def _tracking_error(est_m: np.ndarray, true_m: np.ndarray) -> dict[str, float]:
     err = np.linalg.norm(est_m - true_m, axis=1)
     return {"final_mm": float(err[-1] * 1e3), "rms_mm": float(np.sqrt(np.mean(err**2)) * 1e3)}

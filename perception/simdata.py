@@ -216,10 +216,13 @@ def tracking_sequence(
     level: str | None = None,
     data_seed: int = 0,
     with_true_flow: bool = False,
+    swings: float = 0.5,
 ) -> TrackingSequence:
     """The paper's live tracking: the probe held on the top vertebra in the axial plane while the
     phantom bends from neutral to `max_fraction` (smooth ramp) over `duration_s`; with
-    `with_true_flow`, also every pair's true dense motion (the same frames either way)."""
+    `with_true_flow`, also every pair's true dense motion (the same frames either way). `swings`
+    > 0.5 goes on, back to neutral and out again (one swing: out and back, 2 x `duration_s`), as a
+    patient does through a long hold."""
     from spinemotion.mock_hw.bmode import probe_pose
 
     rng = np.random.default_rng([data_seed, seed, 11])
@@ -231,7 +234,7 @@ def tracking_sequence(
     T_P_U = probe_pose(
         ph, neutral[level][2, 3] + rng.uniform(-0.004, 0.004), y_P=float(rng.uniform(-0.003, 0.003))
     )
-    n = round(duration_s * rate_hz) + 1
+    n = round(2 * swings * duration_s * rate_hz) + 1
     times = np.arange(n) / rate_hz
     fractions = max_fraction * 0.5 * (1 - np.cos(np.pi * times / duration_s))
     images, labels, disp, flows = [], [], [], []

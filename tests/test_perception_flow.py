@@ -140,11 +140,13 @@ def test_the_sum_sheds_its_drift_each_time_the_bone_returns_to_the_first_frame()
     mask[120:123, 60:200] = True
     swing = [*range(0, 12), *range(12, 0, -1)] * 3 + [0]  # 0 -> 12 px -> 0, three times
     totals = {}
-    for search in (None, 2.0e-3):
-        tracker = DisplacementTracker(BiasedFlow(0.3), spacing, anchor_search_m=search)
+    for search, every in ((None, 1), (2.0e-3, 1), (2.0e-3, 4)):
+        tracker = DisplacementTracker(BiasedFlow(0.3), spacing, anchor_search_m=search, anchor_every=every)
         for i, x in enumerate(swing):
             tracker.update(shifted(tex, float(x), 0.0), mask, i)
-        totals[search] = (tracker.total_m[0] / spacing[0], tracker.reanchors)
-    assert totals[None] == (pytest.approx(0.3 * (len(swing) - 1), abs=0.5), 0)  # 21.6 px of drift
-    back_px, reanchors = totals[2.0e-3]
+        totals[search, every] = (tracker.total_m[0] / spacing[0], tracker.reanchors)
+    assert totals[None, 1] == (pytest.approx(0.3 * (len(swing) - 1), abs=0.5), 0)  # 21.6 px of drift
+    back_px, reanchors = totals[2.0e-3, 1]
     assert abs(back_px) < 0.5 and reanchors >= 3  # once a cycle at least; the anchor's own bias only
+    back_px, reanchors = totals[2.0e-3, 4]  # tried on every 4th frame: at most 3 steps' bias since
+    assert abs(back_px) < 0.5 + 3 * 0.3 and reanchors >= 3

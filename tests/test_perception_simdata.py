@@ -71,3 +71,15 @@ def test_the_tracker_fed_true_flow_follows_a_lateral_bend():
     moved = abs(seq.true_disp_m[-1, 0])
     assert moved > 3e-3
     assert abs(est[-1, 0] - seq.true_disp_m[-1, 0]) < 0.05 * moved
+
+
+def test_a_swinging_hold_goes_out_and_back_through_the_ramps_frames():
+    """`eval hold`'s sequences: the bend's ramp, then back to neutral (where the truth is zero)."""
+    ramp = simdata.tracking_sequence("procedural", 901, "left_lateral", duration_s=0.3, max_fraction=0.4,
+                                     data_seed=5)
+    swing = simdata.tracking_sequence("procedural", 901, "left_lateral", duration_s=0.3, max_fraction=0.4,
+                                      data_seed=5, swings=1)
+    assert len(swing.images) == 2 * len(ramp.images) - 1
+    np.testing.assert_array_equal(swing.images[: len(ramp.images)], ramp.images)
+    assert abs(swing.true_disp_m[len(ramp.images) - 1, 0]) > 1e-3
+    assert np.abs(swing.true_disp_m[-1]).max() < 1e-6

@@ -94,7 +94,9 @@ class DisplacementTracker:
     The anchor (module docstring) is tried while the sum is within `anchor_search_m` of it, which
     allows for the drift since the last re-anchoring, and adopted when its own flow is within
     `anchor_accept_m`, where that flow is far more accurate than the sum; `anchor_search_m=None`
-    turns it off. It costs one more flow per frame near the anchor.
+    turns it off. Each try costs one more flow (~4 ms: the region is most of the frame), so it is
+    tried on every `anchor_every`-th frame near the anchor only: a pass through neutral still brings
+    several (the sum adds ~0.02 mm a step in between).
     """
 
     def __init__(
@@ -105,6 +107,7 @@ class DisplacementTracker:
         crop_margin_px: int | None = 24,
         anchor_search_m: float | None = 2.0e-3,
         anchor_accept_m: float = 0.5e-3,
+        anchor_every: int = 4,
     ) -> None:
         self.flow = flow
         self.spacing = np.asarray(spacing_m, dtype=float)
@@ -112,12 +115,14 @@ class DisplacementTracker:
         self.crop_margin_px = crop_margin_px
         self.anchor_search_m = anchor_search_m
         self.anchor_accept_m = anchor_accept_m
+        self.anchor_every = max(1, int(anchor_every))
         self.reset()
 
     def reset(self) -> None:
         self._previous: np.ndarray | None = None
         self._region: np.ndarray | None = None
         self._anchor: Anchor | None = None
+        self._near_anchor = 0  # frames near the anchor so far
         self.total_m = np.zeros(2)
         self.invalid_steps = 0
         self.reanchors = 0  # frames whose total came from the anchor's flow
@@ -164,6 +169,9 @@ class DisplacementTracker:
         if anchor is None or anchor.image is image:
             return None
         if np.linalg.norm(total_m - anchor.total_m) >= self.anchor_search_m:
+            return None
+        self._near_anchor += 1
+        if (self._near_anchor - 1) % self.anchor_every:
             return None
         found = self._displacement(anchor.image, anchor.region, image)
         if found is None:
