@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from spinemotion.config import NodeSpec, RigConfig
-from spinemotion.priority import apply_node_nice, autogroup_nice, lower_this_thread
+from spinemotion.priority import apply_node_nice, autogroup_nice, lower_this_thread, write_autogroup_nice
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "getpriority"), reason="per-thread nice is Linux's")
 
@@ -77,6 +77,28 @@ def test_the_autogroup_nice_is_read_and_the_kernels_default_group_has_none(tmp_p
     file.write_text("")  # the default group (a container, CI): the kernel shows nothing
     assert autogroup_nice(file) is None
     assert autogroup_nice(tmp_path / "absent") is None
+
+
+class RateLimitedAutogroup:
+    """/proc/self/autogroup as the kernel answers a process without CAP_SYS_ADMIN that writes within
+    100 ms of another's write: EAGAIN, `refusals` times."""
+
+    def __init__(self, refusals: int) -> None:
+        self.refusals, self.written = refusals, []
+
+    def write_text(self, text: str) -> None:
+        if self.refusals:
+            self.refusals -= 1
+            raise BlockingIOError(11, "Resource temporarily unavailable")
+        self.written.append(text)
+
+
+def test_an_autogroup_write_the_kernel_rate_limits_waits_its_turn_and_a_lasting_refusal_is_raised():
+    autogroup = RateLimitedAutogroup(refusals=2)
+    write_autogroup_nice(autogroup, -5)
+    assert autogroup.written == ["-5"] and autogroup.refusals == 0
+    with pytest.raises(BlockingIOError):
+        write_autogroup_nice(RateLimitedAutogroup(refusals=5), -5, tries=3)
 
 
 @pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="a kernel without autogroups")

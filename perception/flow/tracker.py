@@ -7,8 +7,8 @@ small band (the echo and the tissue right above it move with the bone; the shado
 texture to follow). The median ignores the part of the region whose flow is wrong (speckle
 decorrelation, a spurious echo); a pair with too few region pixels adds nothing and is flagged.
 
-A sum of per-pair steps drifts: each step's small error stays in it (0.4-0.5 mm per 6 s bend cycle
-with DIS on the mock rig, 0.10 -> 2.12 mm of pose error over a 30-minute hold). The tracker keeps its
+A sum of per-pair steps drifts: each step's small error stays in it (0.4-1.5 mm per 6 s swing with
+DIS, `eval hold`; 0.10 -> 2.12 mm of pose error over a 30-minute hold on the mock rig). The tracker keeps its
 first frame as an anchor, and whenever the sum says the bone is back near it, it measures the flow
 from the anchor directly: within 0.5 mm of it DIS is good to ~0.02 mm, and that measurement replaces
 the sum. A bend that passes through where tracking began (a patient swinging through neutral) thus
