@@ -16,8 +16,10 @@ nodes:
   - name: mock_phantom           # owns the phantom's bend (sim/phantom, sim/cmd/bend)
   - name: mock_kuka              # KUKA controller: FRI on UDP, Sunrise channel on TCP, arm + gelatin contact
     # ticks of 2.5 ms (two per 5 ms FRI period), the arm integrated at 0.83 ms, sim/probe at 200 Hz:
-    # 1 ms ticks took ~40 % of a core of the two a CI machine has (a real controller: 1 ms)
-    args: {tick_s: 0.0025, substeps: 3, probe_publish_every: 2}
+    # 1 ms ticks took ~40 % of a core of the two a CI machine has (a real controller: 1 ms).
+    # stall_dump_ms: a cycle stalled 60 ms (the FRI client trips at 100 ms) writes every thread's
+    # stack to logs/mock_kuka.log: rare 101 ms FRI link losses on a loaded VM are not explained yet
+    args: {tick_s: 0.0025, substeps: 3, probe_publish_every: 2, stall_dump_ms: 60}
   - name: robot                  # the FRI client's 1 kHz loop, robot/state, robot/cmd/*
   - name: mock_us                # US machine: MJPEG on us.url's port, OpenIGTLink on igtl_port
     args: {source: bmode, igtl_port: 18944, screen_size: [640, 480]}

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
 from spinemotion.control.kinematics import PROBE, LbrModel
 from spinemotion.drivers.kuka.protocol import ControlMode, Quality
+from spinemotion.drivers.kuka.realtime import StallWatch
 from spinemotion.mock_hw.kuka.arm import ArmParams, ImpedanceArm
 from spinemotion.mock_hw.kuka.contact import GelatinContact, PhantomSurface, PlaneSurface
 from spinemotion.mock_hw.kuka.controller import HOME_Q, quality_of
@@ -162,3 +165,21 @@ def test_a_send_period_that_is_not_a_whole_number_of_ticks_is_refused() -> None:
         emulator.open_session(("127.0.0.1", 30299), send_period_ms=5)
     finally:
         emulator.close()
+
+
+def test_a_stalled_loop_dumps_every_threads_stack_and_one_on_time_does_not(tmp_path):
+    """The mock rig's `stall_dump_ms`: faulthandler's watchdog, re-armed by the loop, writes where
+    every thread is when the loop stops coming round (it needs no interpreter lock to do so)."""
+    with (tmp_path / "stacks.txt").open("w+") as out:
+        watch = StallWatch(0.2, out)
+        try:
+            for _ in range(60):  # 0.3 s of a loop on its 5 ms cycle
+                watch.arm(time.monotonic_ns())
+                time.sleep(0.005)
+            assert out.tell() == 0 and (tmp_path / "stacks.txt").read_text() == ""
+            watch.arm(time.monotonic_ns())
+            time.sleep(0.6)  # the loop stalls
+        finally:
+            watch.disarm()
+        text = (tmp_path / "stacks.txt").read_text()
+    assert "Timeout (0:00:00.200000)!" in text and "test_a_stalled_loop_dumps_every_threads_stack" in text

@@ -13,6 +13,7 @@ import gc
 import os
 import sys
 from collections.abc import Iterator, Sequence
+from typing import TextIO
 
 PR_SET_TIMERSLACK = 29
 
@@ -103,3 +104,30 @@ def fifo_permitted(priority: int = 1) -> bool:
     thread.start()
     thread.join()
     return bool(result and result[0])
+
+
+class StallWatch:
+    """Dumps every thread's Python stack to `file` when the loop that `arm`s it stalls `after_s`.
+
+    The watchdog is faulthandler's C thread, so it needs no interpreter lock: a loop stuck behind
+    a thread that holds the lock, or inside a call that blocks, shows where (an FRI link loss on the
+    mock rig that no log explained). Re-arming starts a thread (~60 us of CPU), so `arm` re-arms
+    at most every `after_s / 4`; a stall is caught from `after_s` to `1.25 x after_s` on.
+    """
+
+    def __init__(self, after_s: float, file: TextIO | None = None) -> None:
+        import faulthandler
+
+        self._faulthandler = faulthandler
+        self.after_s = float(after_s)
+        self.file = file or sys.stderr
+        self._rearm_ns = int(self.after_s / 4 * 1e9)
+        self._armed_ns = -self._rearm_ns
+
+    def arm(self, now_ns: int) -> None:
+        if now_ns - self._armed_ns >= self._rearm_ns:
+            self._faulthandler.dump_traceback_later(self.after_s, repeat=False, file=self.file)
+            self._armed_ns = now_ns
+
+    def disarm(self) -> None:
+        self._faulthandler.cancel_dump_traceback_later()

@@ -47,7 +47,7 @@ from spinemotion.drivers.kuka.protocol import (
     SafetyState,
     SessionState,
 )
-from spinemotion.drivers.kuka.realtime import gc_paused
+from spinemotion.drivers.kuka.realtime import StallWatch, gc_paused
 from spinemotion.errors import CommandRejected, ConfigError, DeviceTimeoutError, ProtocolError
 from spinemotion.mock_hw.kuka.arm import ImpedanceArm
 from spinemotion.mock_hw.kuka.faults import FaultyLink, FriFaults
@@ -427,26 +427,34 @@ class FriControllerEmulator:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def run(self, stop: threading.Event, max_duration_s: float | None = None) -> None:
-        """The controller's cycle at `tick_s` until `stop` (or the duration) ends it."""
+    def run(self, stop: threading.Event, max_duration_s: float | None = None,
+            stall_watch: StallWatch | None = None) -> None:
+        """The controller's cycle at `tick_s` until `stop` (or the duration) ends it; `stall_watch`
+        dumps every thread's stack when a cycle stalls (a diagnostic, node arg `stall_dump_ms`)."""
         tick_ns = int(self.tick_s * 1e9)
         start = time.monotonic_ns()
         end = start + int(max_duration_s * 1e9) if max_duration_s else None
         next_tick = start
         with gc_paused():
-            while not stop.is_set() and (end is None or next_tick < end):
-                self._cycle()
-                if self._tick % 1000 == 0:
-                    import gc
+            try:
+                while not stop.is_set() and (end is None or next_tick < end):
+                    self._cycle()
+                    if self._tick % 1000 == 0:
+                        import gc
 
-                    gc.collect(0)
-                next_tick += tick_ns
-                now = time.monotonic_ns()
-                if now > next_tick + tick_ns:  # fell more than a tick behind: resync, counted
-                    self.stats.overruns += 1
-                    next_tick = now
-                elif next_tick > now:
-                    time.sleep((next_tick - now) * 1e-9)
+                        gc.collect(0)
+                    next_tick += tick_ns
+                    now = time.monotonic_ns()
+                    if stall_watch is not None:
+                        stall_watch.arm(now)
+                    if now > next_tick + tick_ns:  # fell more than a tick behind: resync, counted
+                        self.stats.overruns += 1
+                        next_tick = now
+                    elif next_tick > now:
+                        time.sleep((next_tick - now) * 1e-9)
+            finally:
+                if stall_watch is not None:
+                    stall_watch.disarm()
 
     def _cycle(self) -> None:
         with self.lock:

@@ -72,7 +72,7 @@ def _attach_phantom_surface(config: RigConfig, emulator: Any, stiffness: float, 
 def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     from spinemotion.control.kinematics import LbrModel
     from spinemotion.drivers.kuka.node import tool_transform
-    from spinemotion.drivers.kuka.realtime import apply_realtime
+    from spinemotion.drivers.kuka.realtime import StallWatch, apply_realtime
     from spinemotion.mock_hw.kuka.arm import ArmParams, ImpedanceArm
     from spinemotion.mock_hw.kuka.contact import GelatinContact, PlaneSurface
     from spinemotion.mock_hw.kuka.controller import HOME_Q, QUALITY_TIME_CONSTANT_S, FriControllerEmulator
@@ -107,10 +107,15 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
             threading.Thread(target=_attach_phantom_surface, args=(config, emulator, stiffness, damping),
                              name="phantom-surface", daemon=True).start()
 
+        stall_watch = StallWatch(float(args["stall_dump_ms"]) * 1e-3) if "stall_dump_ms" in args else None
+
         def loop() -> None:
             for note in apply_realtime(rc.realtime_priority, rc.cpu_affinity):
                 log.info("mock_kuka: %s", note)
-            emulator.run(stop)
+            if stall_watch is not None:
+                log.info("mock_kuka: a cycle stalled %.0f ms dumps every thread's stack here",
+                         stall_watch.after_s * 1e3)
+            emulator.run(stop, stall_watch=stall_watch)
 
         thread = threading.Thread(target=loop, name="fri-controller", daemon=True)
         thread.start()
