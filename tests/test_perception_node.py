@@ -25,7 +25,7 @@ from spinemotion.msgs import (
     Vector3,
 )
 from spinemotion.perception.compounding import read_ply
-from spinemotion.perception.node import run
+from spinemotion.perception.node import FRAME_BACKLOG, run
 from spinemotion.perception.pipeline import PerceptionPipeline
 
 SPACING = (0.15e-3, 0.27e-3)
@@ -154,7 +154,7 @@ def test_a_sweep_keeps_every_frame_a_slow_worker_gets_behind_on(node, tmp_path, 
     process = PerceptionPipeline.process
 
     def slow_process(self, *args, **kwargs):
-        time.sleep(0.03)  # 30 ms a frame: the burst below comes ~10x faster than that
+        time.sleep(0.05)  # 50 ms a frame: the burst below comes ~10x faster than that
         return process(self, *args, **kwargs)
 
     monkeypatch.setattr(PerceptionPipeline, "process", slow_process)
@@ -162,17 +162,23 @@ def test_a_sweep_keeps_every_frame_a_slow_worker_gets_behind_on(node, tmp_path, 
     health = []
     bus.subscriber("perception/health", NodeHealth, health.append)
     send, _ = frame_sender(bus)
+
+    def received() -> int:
+        return health[-1].counters.get("received_frames", 0) if health else 0
+
     assert bus.call("perception", "sweep_start", SimpleRequest(), CommandReply).accepted
-    for i in range(40):  # within ~0.1 s: the worker needs 1.2 s for them
-        send(i, pause_s=0.0)
-    time.sleep(0.2)  # delivered on loopback; the worker is still on the first few
+    for i in range(40):  # within ~0.2 s: the worker needs 2 s for them
+        # 5 ms apart, not back to back: a burst that fills Zenoh's send queue is dropped by the bus
+        # (congestion control DROP, as a live stream should be) before the node could hold it
+        send(i, pause_s=0.005)
+    assert wait_until(lambda: received() >= 40, 5.0), f"the bus delivered {received()} of the 40 frames"
     replies = []
     stopping = threading.Thread(target=lambda: replies.append(bus.call(
         "perception", "sweep_stop", SimpleRequest(reason="burst"), CommandReply, timeout_s=20)))
     stopping.start()
     time.sleep(0.2)
-    for i in range(60, 63):  # after the stop, behind the held frames: not the sweep's
-        send(i, pause_s=0.0)
+    for i in range(60, 60 + FRAME_BACKLOG):  # after the stop, behind the held frames: not the sweep's
+        send(i, pause_s=0.0)  # (more than the live hand-over holds would push out the oldest, counted)
     stopping.join(25)
     assert replies and replies[0].accepted, replies
     z_mm = np.round(read_ply(tmp_path / "burst.ply").points_m[:, 2] * 1e3)  # frame i lies at i mm
