@@ -40,12 +40,14 @@ def us_image(frame: UsFrame) -> RawImage:
                     height=frame.height, encoding="mono8", step=frame.width, data=frame.data)
 
 
+_MASK_GREYS = bytes(min(255, 40 * v) for v in range(256))
+
+
 def mask_image(mask: BoneMask) -> RawImage:
     """Labels scaled for the eye: vertebra k shows as 40·k grey, unassigned bone as white."""
-    lut = bytes(min(255, 40 * v) if v != 255 else 255 for v in range(256))
     return RawImage(timestamp=timestamp(mask.stamp_ns), frame_id="U", width=mask.width,
                     height=mask.height, encoding="mono8", step=mask.width,
-                    data=mask.labels.translate(lut))
+                    data=mask.labels.translate(_MASK_GREYS))
 
 
 def vertebra_transforms(poses: VertebraPoses) -> FrameTransforms:
