@@ -1,4 +1,5 @@
-"""Opt-in memory diagnostics for a node: `SPINEMOTION_TRACEMALLOC=robot,fusion` (or `all`).
+"""A node's memory: giving freed heap back to the OS, and opt-in diagnostics
+(`SPINEMOTION_TRACEMALLOC=robot,fusion`, or `all`).
 
 A named node starts tracemalloc and logs, every `SPINEMOTION_TRACEMALLOC_PERIOD_S` (default 30 s),
 its RssAnon, the Python-traced total and the top allocation sites grown since the first report. The
@@ -11,16 +12,44 @@ tracing every allocation slows a node several-fold, so its timings mean nothing 
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import threading
 import tracemalloc
+from collections.abc import Callable
 
 log = logging.getLogger(__name__)
 
 ENV = "SPINEMOTION_TRACEMALLOC"
 ENV_PERIOD = "SPINEMOTION_TRACEMALLOC_PERIOD_S"
 TOP = 8
+
+
+def _glibc_malloc_trim() -> Callable[[int], int] | None:
+    try:
+        return ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):  # not glibc (musl, macOS): nothing to call
+        return None
+
+
+_MALLOC_TRIM = _glibc_malloc_trim()
+
+
+def release_freed_heap() -> bool:
+    """Returns the heap's free pages to the OS (glibc `malloc_trim(0)`); False where there is no such call.
+
+    glibc keeps freed memory in its arenas (one per thread that allocates: Zenoh's callback threads,
+    a node's workers) and gives back only a free top of the main heap. Measured:
+    - a recorder's drained 14 MB backlog still counted 13.3 MB of RssAnon, 0.1 MB after the trim
+      (its 30-minute soak grew 28.5 MB with the queue at its 16 MB bound; 3.3 MB with the trim);
+    - perception held 97 MB of RssAnon 30 s into live tracking and grew 1.2 MB/min; trimmed every
+      30 s (`NodeRuntime`), 73 MB, and 1.2 MB over the next 5.5 minutes, then flat. A trim took 0.2 ms.
+    """
+    if _MALLOC_TRIM is None:
+        return False
+    _MALLOC_TRIM(0)
+    return True
 
 
 def wanted(name: str, env: dict[str, str] | os._Environ[str] = os.environ) -> bool:

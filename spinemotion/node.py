@@ -22,6 +22,9 @@ STACKS_SIGNAL = signal.SIGUSR1  # a node writes every thread's stack to its stde
 log = logging.getLogger(__name__)
 
 HEALTH_PERIOD_S = 1.0
+# Freed heap is handed back to the OS this often (`memtrace.release_freed_heap`): without it
+# perception's RssAnon grew 1.2 MB/min in live tracking, with it it stays flat.
+HEAP_TRIM_PERIOD_S = 30.0
 
 
 def rss_bytes() -> int:
@@ -34,9 +37,14 @@ def rss_bytes() -> int:
 
 
 class NodeRuntime:
-    """A node's bus plus a health publisher thread; `status`/`message` and `counters` feed it."""
+    """A node's bus plus a health publisher thread; `status`/`message` and `counters` feed it.
 
-    def __init__(self, config: RigConfig, name: str, counters: Callable[[], dict[str, int]] | None = None):
+    The same thread trims the heap every `heap_trim_s` (None: never). The real-time nodes opt out: a
+    trim holds each malloc arena's lock in turn (~0.2 ms), and their loop must never wait on one.
+    """
+
+    def __init__(self, config: RigConfig, name: str, counters: Callable[[], dict[str, int]] | None = None,
+                 heap_trim_s: float | None = HEAP_TRIM_PERIOD_S):
         self.config = config
         self.name = name
         self.status = "starting"
@@ -44,17 +52,25 @@ class NodeRuntime:
         self._extra_counters = counters
         self._started = time.monotonic()
         self._stop = threading.Event()
+        self.heap_trim_s = heap_trim_s
+        self.heap_trim_max_us = 0  # the longest trim so far, in health
         self.bus = Bus.from_config(config, name)
         self._health = self.bus.publisher("health", NodeHealth)
         self._thread = threading.Thread(target=self._publish_health, name=f"{name}-health", daemon=True)
         self._thread.start()
 
     def _publish_health(self) -> None:
+        last_trim = time.monotonic()
         while not self._stop.wait(HEALTH_PERIOD_S):
+            if self.heap_trim_s is not None and time.monotonic() - last_trim >= self.heap_trim_s:
+                t0 = time.perf_counter_ns()
+                if memtrace.release_freed_heap():
+                    self.heap_trim_max_us = max(self.heap_trim_max_us, (time.perf_counter_ns() - t0) // 1000)
+                last_trim = time.monotonic()
             self.publish_health()
 
     def publish_health(self) -> None:
-        counters = self.bus.counters.as_dict()
+        counters = {**self.bus.counters.as_dict(), "heap_trim_max_us": self.heap_trim_max_us}
         if self._extra_counters is not None:
             counters.update(self._extra_counters())
         self._health.put(NodeHealth(

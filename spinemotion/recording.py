@@ -10,7 +10,6 @@ most the chunk it was filling.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import errno
 import logging
 import queue
@@ -32,6 +31,7 @@ from spinemotion.bus import Bus, RawSample
 from spinemotion.config import RigConfig
 from spinemotion.errors import BusError, SpinemotionError
 from spinemotion.foxglove_view import companion
+from spinemotion.memtrace import release_freed_heap
 from spinemotion.msgs import MESSAGE_TYPES, descriptor_set
 
 log = logging.getLogger(__name__)
@@ -65,31 +65,6 @@ def unused_path(path: Path) -> Path:
         n += 1
         candidate = path.with_name(f"{path.stem}-{n}{path.suffix}")
     return candidate
-
-
-def _glibc_malloc_trim() -> Callable[[int], int] | None:
-    try:
-        return ctypes.CDLL(None).malloc_trim
-    except (OSError, AttributeError):  # not glibc (musl, macOS): nothing to call
-        return None
-
-
-_MALLOC_TRIM = _glibc_malloc_trim()
-
-
-def release_freed_heap() -> bool:
-    """Returns the heap's free pages to the OS (glibc `malloc_trim(0)`); False where there is no such call.
-
-    A drained backlog's payloads are freed, but glibc keeps the pages in its arenas (Zenoh's callback
-    threads allocate them in arenas of their own): a 14 MB backlog that had drained still counted
-    13.3 MB of RssAnon, 0.1 MB after the trim (measured). In 30-minute soaks the recorder's RssAnon
-    grew 28.5 MB with its queue at the 16 MB bound; with the trim, 3.3 MB (20 trims, the queue's
-    high-water mark 7.8 MB).
-    """
-    if _MALLOC_TRIM is None:
-        return False
-    _MALLOC_TRIM(0)
-    return True
 
 
 class _WriteThrough:

@@ -317,7 +317,9 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
         for note in apply_realtime(priority - 1):
             log.info("robot (other threads): %s", note)
     holder: list[RobotNode] = []
-    with NodeRuntime(config, name, counters=lambda: holder[0].counters() if holder else {}) as runtime:
+    # no heap trims here: the FRI loop must never wait on a malloc arena a trim holds
+    with NodeRuntime(config, name, counters=lambda: holder[0].counters() if holder else {},
+                     heap_trim_s=None) as runtime:
         node = RobotNode(config, runtime)
         holder.append(node)
         node.start_loop(stop)

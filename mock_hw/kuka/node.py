@@ -96,7 +96,7 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     faults = FriFaults(**args.get("faults", {}))
     if rc.realtime_priority > 1:  # the other threads just below the loop (see drivers.kuka.node)
         apply_realtime(rc.realtime_priority - 1)
-    with NodeRuntime(config, name) as runtime:
+    with NodeRuntime(config, name, heap_trim_s=None) as runtime:  # no trims beside its loop (NodeRuntime)
         world = BusWorld(runtime.bus)
         emulator = FriControllerEmulator(
             arm, model, host=rc.controller_host, world=world, faults=faults, seed=config.phantom.seed,
