@@ -154,6 +154,7 @@ def register(groups) -> None:
             "recorder": {**live["counters"]["recorder"], "max_queued_kb": live["recorder_max_queued_kb"],
                          "heap_trims": live["recorder_heap_trims"]},
             "tracking_hz": live["tracking_hz"], "us_frame_hz": live["us_frame_hz"],
+            "track_reanchors": live["counters"]["perception"]["track_reanchors"],  # the tracker's anchor
             "frame_to_pose_latency_p99_ms": live["frame_to_pose_latency_p99_ms"],
             "per_minute": live["per_minute"], "accuracy": live.get("accuracy"), "scan": live["scan"],
             "graph_stop_s": live["graph_stop_s"], "exit_codes": live["exit_codes"],

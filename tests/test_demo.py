@@ -97,6 +97,7 @@ def test_short_soak_measures_memory_fri_drops_and_latency(demo, tmp_path: Path) 
     assert soak["fri"]["replies"] > 1000 and 0 <= soak["fri_late_fraction"] <= 1
     assert all(isinstance(v, int) for v in soak["drops"].values()), soak["drops"]
     assert soak["tracking_hz"] > 1 and soak["per_minute"] and soak["per_minute"][0]["latency_p99_ms"] > 0
+    assert isinstance(soak["track_reanchors"], int), soak.get("track_reanchors")
     assert 0 < soak["per_minute"][0]["error_median_mm"] < 10, soak["per_minute"]  # scored by the truth
     assert soak["frame_to_pose_latency_p99_ms"] > 0 and soak["graph_stop_s"] < 10
     assert set(soak["recorder"]) == {"recorded", "dropped", "max_queued_kb", "heap_trims"}, soak["recorder"]
