@@ -22,8 +22,7 @@ STACKS_SIGNAL = signal.SIGUSR1  # a node writes every thread's stack to its stde
 log = logging.getLogger(__name__)
 
 HEALTH_PERIOD_S = 1.0
-# Freed heap is handed back to the OS this often (`memtrace.release_freed_heap`): without it
-# perception's RssAnon grew 1.2 MB/min in live tracking, with it it stays flat.
+# Freed heap is handed back to the OS this often (`memtrace.release_freed_heap`, which gives the figures)
 HEAP_TRIM_PERIOD_S = 30.0
 
 
