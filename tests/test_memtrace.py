@@ -73,9 +73,9 @@ def freed_heap_kept_mb(trim: str) -> list[float]:
 
 
 def test_a_nodes_runtime_hands_freed_heap_back_and_one_that_opted_out_keeps_it():
-    """glibc keeps a worker thread's freed blocks in its arena (perception's RssAnon grew 1.2 MB/min
-    in live tracking); the node runtime's periodic trim returns them, except where a real-time node
-    opted out (`heap_trim_s=None`)."""
+    """glibc keeps a worker thread's freed blocks in its arena (perception held 24 MB of them 30 s into
+    live tracking); the node runtime's periodic trim returns them, except where a real-time node opted
+    out (`heap_trim_s=None`)."""
     import platform
 
     if platform.libc_ver()[0] != "glibc":
