@@ -92,6 +92,28 @@ def test_pose_buffer_interpolates_and_refuses_outside_its_span():
         buf.add(10, np.eye(4))
 
 
+@given(st.integers(1, 9), st.integers(1, 40), st.integers(0, 2**32 - 1))
+def test_a_full_pose_buffer_keeps_the_newest_samples_and_interpolates_across_its_wrap(size, added, seed):
+    rng = np.random.default_rng(seed)
+    stamps = np.cumsum(rng.integers(1, 1000, size=added))
+    poses = [g.from_rotvec(rng.normal(size=3) * 0.5, rng.normal(size=3)) for _ in range(added)]
+    buf = g.PoseBuffer(max_samples=size)
+    for stamp, T in zip(stamps, poses, strict=True):
+        buf.add(int(stamp), T)
+    kept = min(size, added)
+    assert len(buf) == kept
+    assert buf.span_ns() == (int(stamps[-kept]), int(stamps[-1]))
+    for i in range(added - kept, added - 1):  # between each kept pair, and on each kept sample
+        t0, t1 = int(stamps[i]), int(stamps[i + 1])
+        mid = (t0 + t1) // 2
+        assert np.allclose(buf.lookup(mid), g.interpolate(poses[i], poses[i + 1], (mid - t0) / (t1 - t0)))
+        assert np.allclose(buf.lookup(t0), poses[i])
+    assert np.allclose(buf.lookup(int(stamps[-1])), poses[-1])
+    if added > size:
+        with pytest.raises(LookupError):
+            buf.lookup(int(stamps[-kept]) - 1)
+
+
 def test_frame_graph_resolves_the_papers_chain():
     rng = np.random.default_rng(1)
 
