@@ -10,7 +10,6 @@ turn the world into device readings, and only emulators and the scorer may read 
 
 from __future__ import annotations
 
-import math
 import threading
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
@@ -46,30 +45,6 @@ class WorldView(Protocol):
     def probe_state(self) -> ProbeTruth | None: ...
 
     def phantom_state(self) -> PhantomTruth | None: ...
-
-
-def quat_xyzw(R: list[list[float]], canonical: bool = True) -> tuple[float, float, float, float]:
-    """Unit quaternion (x, y, z, w) of a rotation matrix given as nested lists, bit for bit what
-    scipy's `Rotation.from_matrix(R).as_quat()` gives (with `canonical`, w >= 0 as `geometry.to_quat`).
-
-    Shepperd's method on plain floats, scipy's branch order and arithmetic: scipy takes about 130 us
-    per call here, which the robot emulator paid at 250 Hz (`sim/probe`) and the tracker per tool.
-    """
-    trace = R[0][0] + R[1][1] + R[2][2]
-    decision = (R[0][0], R[1][1], R[2][2], trace)
-    choice = decision.index(max(decision))
-    if choice == 3:
-        q = [R[2][1] - R[1][2], R[0][2] - R[2][0], R[1][0] - R[0][1], 1 + trace]
-    else:
-        i, j, k = choice, (choice + 1) % 3, (choice + 2) % 3
-        q = [0.0, 0.0, 0.0, R[k][j] - R[j][k]]
-        q[i] = 1 - trace + 2 * R[i][i]
-        q[j] = R[j][i] + R[i][j]
-        q[k] = R[k][i] + R[i][k]
-    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    if canonical and q[3] < 0:
-        norm = -norm
-    return q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm
 
 
 def _R(columns: list[list[float]]) -> np.ndarray:

@@ -64,10 +64,32 @@ def from_quat(q_xyzw: Sequence[float], t: Sequence[float] = (0.0, 0.0, 0.0)) -> 
 
 def to_quat(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(quaternion xyzw with w >= 0, translation) of a transform."""
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
-    if q[3] < 0:
-        q = -q
-    return q, T[:3, 3].copy()
+    return np.array(quat_xyzw(np.asarray(T, dtype=float)[:3, :3].tolist())), T[:3, 3].copy()
+
+
+def quat_xyzw(R: list[list[float]], canonical: bool = True) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w) of a rotation matrix given as nested lists, bit for bit what
+    scipy's `Rotation.from_matrix(R).as_quat()` gives (with `canonical`, w >= 0 as `to_quat`).
+
+    Shepperd's method on plain floats, scipy's branch order and arithmetic: scipy's `from_matrix`
+    takes 130-155 us a call (scipy 1.17), which every pose on the bus paid: the robot emulator at
+    200 Hz (`sim/probe`), the tracker per tool, fusion per vertebra.
+    """
+    trace = R[0][0] + R[1][1] + R[2][2]
+    decision = (R[0][0], R[1][1], R[2][2], trace)
+    choice = decision.index(max(decision))
+    if choice == 3:
+        q = [R[2][1] - R[1][2], R[0][2] - R[2][0], R[1][0] - R[0][1], 1 + trace]
+    else:
+        i, j, k = choice, (choice + 1) % 3, (choice + 2) % 3
+        q = [0.0, 0.0, 0.0, R[k][j] - R[j][k]]
+        q[i] = 1 - trace + 2 * R[i][i]
+        q[j] = R[j][i] + R[i][j]
+        q[k] = R[k][i] + R[i][k]
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if canonical and q[3] < 0:
+        norm = -norm
+    return q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm
 
 
 def from_rotvec(rotvec: Sequence[float], t: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -112,6 +112,18 @@ def test_a_full_pose_buffer_keeps_the_newest_samples_and_interpolates_across_its
     if added > size:
         with pytest.raises(LookupError):
             buf.lookup(int(stamps[-kept]) - 1)
+
+
+@given(vec3, st.floats(0.0, np.pi), st.booleans())
+def test_to_quat_is_bit_for_bit_scipys_quaternion(axis, angle, canonical):
+    assume(np.linalg.norm(axis) > 1e-3)
+    R = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+    expected = Rotation.from_matrix(R).as_quat()
+    if canonical and expected[3] < 0:
+        expected = -expected
+    assert np.array_equal(g.quat_xyzw(R.tolist(), canonical=canonical), expected)
+    if canonical:
+        assert np.array_equal(g.to_quat(g.make_T(R))[0], expected)
 
 
 def test_frame_graph_resolves_the_papers_chain():

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from spinemotion.config import RigConfig
-from spinemotion.mock_hw.device_world import quat_xyzw
+from spinemotion.geometry import quat_xyzw
 from spinemotion.mock_hw.kuka.world import PhantomTruth, ProbeTruth
 
 log = logging.getLogger(__name__)

@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 from spinemotion.drivers.tracker import protocol
 from spinemotion.drivers.tracker.protocol import PortStatus
 from spinemotion.errors import ProtocolError
-from spinemotion.mock_hw.device_world import quat_xyzw
+from spinemotion.geometry import quat_xyzw
 
 log = logging.getLogger(__name__)
 
