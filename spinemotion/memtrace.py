@@ -45,8 +45,9 @@ def release_freed_heap() -> bool:
       (its 30-minute soak grew 28.5 MB with the queue at its 16 MB bound; 3.3 MB with the trim);
     - perception held 97 MB of RssAnon 30 s into live tracking and grew 7.0 MB in the next 5.7 min;
       trimmed every 30 s (`NodeRuntime`), 73 MB and 1.2 MB in 5.5 min (8-minute `bench pipeline`). A trim
-      took 0.2 ms. Over a 30-minute soak it still grew 13.9 MB (16.2 MB untrimmed): a slow growth of
-      ~0.5 MB/min that freed heap does not explain.
+      took 0.2 ms. Over a 30-minute soak it still grew 13.9 MB (16.2 MB untrimmed), ~0.5 MB/min for
+      17 minutes and then flat: not freed heap, but its 20 000-sample flange history filling
+      (`geometry.PoseBuffer`, 305 bytes a sample then, 136 since).
     """
     if _MALLOC_TRIM is None:
         return False
