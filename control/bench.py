@@ -33,6 +33,7 @@ from spinemotion.geometry import make_T, to_quat
 from spinemotion.msgs import Pose, Quaternion, SweepRequest, Vector3
 
 RT_PRIORITY = 50
+TRUTH_POLL_MAX_S = 0.005  # a truth poll's round trip, at most (measured 0.6 ms median, 1.9 ms max)
 # Probe pointing down (-z_R), image columns along -x_R, elevation (out of the image plane) along -y_R:
 # with the spine along y_R, that is the axial plane.
 R_R_PROBE_DOWN = np.diag([-1.0, 1.0, -1.0])
@@ -78,6 +79,7 @@ class TruthLog:
     t: list[float] = field(default_factory=list)
     force_R: list[np.ndarray] = field(default_factory=list)
     q: list[np.ndarray] = field(default_factory=list)
+    slow_polls: int = 0  # answered later than TRUTH_POLL_MAX_S: left out, their instant is unknown
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return np.array(self.t), np.array(self.force_R).reshape(-1, 3), np.array(self.q).reshape(-1, 7)
@@ -184,11 +186,16 @@ class SweepRig:
         apply_realtime(10)  # see rt_call: a GIL holder must not be descheduled
         period = 1.0 / self.truth_hz
         while not self._stop.wait(period):
+            asked = time.monotonic()
             try:
                 s = self.emulator.stats(reset=True)
             except Exception:  # the emulator is closing
                 return
-            self.truth.t.append(time.monotonic())
+            answered = time.monotonic()
+            if answered - asked > TRUTH_POLL_MAX_S:  # when it was read is unknown: a force rising at
+                self.truth.slow_polls += 1         # touchdown looked 0.8 N off in a loaded clean clone
+                continue
+            self.truth.t.append(answered)
             self.truth.force_R.append(np.asarray(s["force_R"]))
             self.truth.q.append(np.asarray(s["q"]))
 
@@ -390,6 +397,7 @@ def sweep_bench(anatomy: str = "procedural", seed: int = 0, speed_m_s: float = 0
             "normal_offset_std_mm": round(score.normal_offset_std_m * 1e3, 3),
             "sweep_duration_s": round(score.duration_s, 3),
             "truth_samples": score.samples, "truth_check_max_n": round(score.truth_check_max_n, 4),
+            "truth_slow_polls": rig.truth.slow_polls,
         })
     result.update({
         "sweep_length_mm": round(float(np.linalg.norm(p1 - p0)) * 1e3, 1),

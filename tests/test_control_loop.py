@@ -79,7 +79,7 @@ def test_sweep_holds_5_newtons_on_the_line(fresh: SweepRig) -> None:
     print(f"\nsweep 80 mm at {SPEED * 1e3:.0f} mm/s, friction 0.2: force RMS {score.force_rms_n:.3f} N, "
           f"max error {score.force_max_err_n:.3f} N, lateral max {score.path_dev_max_m * 1e3:.3f} mm, "
           f"normal offset {score.normal_offset_mean_m * 1e3:.2f} mm, "
-          f"truth check {score.truth_check_max_n:.3f} N")
+          f"truth check {score.truth_check_max_n:.3f} N ({fresh.truth.slow_polls} slow polls left out)")
     assert score.force_rms_n <= 0.5 and score.force_max_err_n <= 1.5
     assert score.path_dev_max_m <= 1e-3
     assert score.duration_s == pytest.approx(0.08 / SPEED, rel=0.25)
