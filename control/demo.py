@@ -287,8 +287,7 @@ class StartFusionNode:
         except SpinemotionError as err:
             raise ScanError(f"the fusion node did not come up: {err}") from err
         ctx.alive = ctx.bus.alive_nodes(timeout_s=1.0)
-        ctx.warnings[:] = [w for w in ctx.warnings if not w.startswith("fusion node not running")]
-        ctx.report.update(force=True, warnings=list(ctx.warnings), message="fusion node up")
+        ctx.report.update(force=True, message="fusion node up")
 
 
 class ShareNeutralModel:
@@ -419,10 +418,15 @@ def demo_steps(config: RigConfig, run: DemoRun, launchers: list, timeout_s: floa
     """The default protocol with the neutral model shared before the sweeps, recording gated on
     contact, and the fusion node started (and the robot checked) before live tracking."""
     from spinemotion.control.protocol import default_steps
+    from spinemotion.control.steps import CalibrationCheck
 
     steps: list = []
     for step in default_steps(config):
-        if step.name.startswith("sweep_"):
+        if step.name == "calibration_check":
+            # fusion starts with the registrations (StartFusionNode): waiting for it here cost every
+            # demo the check's whole 30 s start-up window, and its warning was wrong for the run
+            steps.append(CalibrationCheck(started_later=("fusion",)))
+        elif step.name.startswith("sweep_"):
             steps += [EnsureCommanding(step.name), ContactSweep(step.direction)]
         elif step.name.startswith("compound_"):
             steps.append(CompoundedDuringSweep(step.direction))

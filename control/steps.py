@@ -59,9 +59,15 @@ def _call(ctx: ScanContext, node: str, verb: str, reason: str = "", timeout_s: f
 
 
 class CalibrationCheck:
-    """The rig is ready: robot commanding with good FRI quality, the calibration chain loads."""
+    """The rig is ready: robot commanding with good FRI quality, the calibration chain loads.
+
+    `started_later`: nodes of the rig that a later step starts (the demo's fusion node, once the
+    registrations exist): not waited for, and not warned about here."""
 
     name, weight, direction = "calibration_check", 1.0, ""
+
+    def __init__(self, started_later: tuple[str, ...] = ()) -> None:
+        self.started_later = frozenset(started_later)
 
     def run(self, ctx: ScanContext) -> None:
         from spinemotion.fusion.calibration import CalibrationChain
@@ -76,6 +82,7 @@ class CalibrationCheck:
         # The other nodes this rig configures may still be loading (the phantom's meshes, the models):
         # give them the same start-up window, then go on with what is up and warn about the rest.
         wanted = {spec.name for spec in ctx.config.nodes} & ({"mock_phantom"} | set(OPTIONAL_NODES))
+        wanted -= self.started_later
         while not wanted <= ctx.alive and time.monotonic() < deadline:
             ctx.control.sleep(0.2)
             ctx.alive = ctx.bus.alive_nodes(timeout_s=1.0)  # type: ignore[attr-defined]
@@ -92,7 +99,7 @@ class CalibrationCheck:
             raise ScanError(f"calibration: {err}") from err
         ctx.T_C_R, ctx.T_F_U = chain.T_C_R, chain.T_F_U
         for node, consequence in OPTIONAL_NODES.items():
-            if node not in ctx.alive:
+            if node not in ctx.alive and node not in self.started_later:
                 ctx.warn(consequence)
 
 

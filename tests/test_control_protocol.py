@@ -184,6 +184,20 @@ def test_lost_fri_mid_sweep_ends_in_a_clear_error_with_the_robot_held(rig: dict,
     assert rig["robot"][0].session_state == 4, "not commanding again after robot-cmd reset"
 
 
+def test_a_check_does_not_wait_for_or_warn_about_a_node_a_later_step_starts(rig: dict) -> None:
+    """The demo's fusion node starts once the registrations exist: its calibration check waited out its
+    whole 30 s start-up window for it, in every `make demo`, and warned that fusion was not running."""
+    from spinemotion.control.steps import CalibrationCheck
+
+    config = rig["config"].model_copy(deep=True)
+    config.nodes = [*config.nodes, NodeSpec(name="fusion")]
+    started = time.monotonic()
+    summary = run_scan(config, steps=[CalibrationCheck(started_later=("fusion",))])
+    assert summary["status"] == "done", summary
+    assert time.monotonic() - started < 15.0
+    assert not any("fusion" in w for w in summary["warnings"]), summary["warnings"]
+
+
 @pytest.mark.parametrize("ending", ["trip", "silence"])
 def test_the_live_tracking_hold_ends_when_the_robot_trips_or_falls_silent(rig_config, tmp_path, ending):
     """The hold watches the robot: a trip on scan/state, or robot/state stopping (the robot node publishes
