@@ -312,14 +312,29 @@ class ShareNeutralModel:
         publisher.undeclare()
 
 
+FRI_TRIPS = ("fri_link", "fri_session")  # the robot node's trip kinds of a dropped FRI link
+
+
+def interrupted_by_fri(err: SpinemotionError) -> bool:
+    """Whether a failed robot step ended because the FRI link dropped out of commanding (not a force
+    or workspace trip, which the unattended operator must not paper over)."""
+    return str(getattr(err, "trip_reason", "")).startswith(FRI_TRIPS) or "FRI" in str(err)
+
+
 class ContactSweep:
     """control's Sweep, with perception recording only while the probe is on the skin (the robot's
     `sweep/sweep` phase): frames of the approach and the retract are uncoupled, carry no anatomy, and
     the U-Net marks a band under the face of such frames as bone (rows 4-6, seen in the demo's MCAP),
     which compounding would put centimetres above the spine. The sweep's cloud goes where control's
-    Compound step would put it."""
+    Compound step would put it.
+
+    A sweep that an FRI drop ends (the robot holds, the trip is reported) is done again: the unattended
+    operator resets and retracts, as docs/operator.md section 5 says, and sweeps again from the start
+    (not the whole scan), up to `MAX_ATTEMPTS` in all, each a warning. On a starved 2-core PC the link
+    can miss its deadline, and such a drop ended whole demos. Any other trip ends the scan."""
 
     weight = 6.0
+    MAX_ATTEMPTS = 3
 
     def __init__(self, direction: str) -> None:
         from spinemotion.control.steps import Sweep
@@ -329,13 +344,32 @@ class ContactSweep:
 
     def run(self, ctx) -> None:
         from spinemotion.control.protocol import ScanError
+
+        for attempt in range(1, self.MAX_ATTEMPTS + 1):
+            try:
+                self._sweep(ctx)
+                break
+            except ScanError as err:
+                if attempt == self.MAX_ATTEMPTS or not interrupted_by_fri(err):
+                    raise
+                ctx.warn(f"{self.name} interrupted by an FRI drop ({err.trip_reason or err}); reset, "
+                         f"retract and sweep again (attempt {attempt + 1} of {self.MAX_ATTEMPTS})")
+                EnsureCommanding(f"{self.name} again").run(ctx)
+                reply = ctx.robot.retract(f"{self.name}: lift off before sweeping again")
+                if reply is None or not reply.done:
+                    why = reply.reason if reply is not None else "no reply"
+                    raise ScanError(f"{self.name}: the retract after the FRI drop failed ({why})") from err
+        ctx.results[self.direction]["sweep"]["attempts"] = attempt
+
+    def _sweep(self, ctx) -> None:
+        from spinemotion.control.protocol import ScanError
         from spinemotion.control.steps import _call
 
         if "perception" not in ctx.alive:
             self.inner.run(ctx)
             return
         recording = {"started": False, "cloud": None, "error": None}
-        done = threading.Event()
+        done, watcher_stopping = threading.Event(), threading.Event()
 
         def watch() -> None:
             while not done.is_set():
@@ -345,6 +379,7 @@ class ContactSweep:
                         _call(ctx, "perception", "sweep_start", self.name)
                         recording["started"] = True
                     elif recording["started"] and controller != "sweep/sweep" and recording["cloud"] is None:
+                        watcher_stopping.set()
                         reply = _call(ctx, "perception", "sweep_stop", self.name, timeout_s=120.0)
                         recording["cloud"] = reply.reason
                         return
@@ -362,6 +397,8 @@ class ContactSweep:
             ctx.alive.add("perception")
             deadline = time.monotonic() + 150.0
             while watcher.is_alive() and recording["started"] and time.monotonic() < deadline:
+                if ctx.robot.state_age_s() > 2.0 and not watcher_stopping.is_set():
+                    break  # no robot/state (the FRI loop ended): the line's end will not be seen
                 watcher.join(0.2)  # compounding the frames of the line
             done.set()
             watcher.join(1.0)

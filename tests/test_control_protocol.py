@@ -198,6 +198,48 @@ def test_a_check_does_not_wait_for_or_warn_about_a_node_a_later_step_starts(rig:
     assert not any("fusion" in w for w in summary["warnings"]), summary["warnings"]
 
 
+def test_the_demo_sweeps_again_after_an_fri_drop_once_reset_and_retracted(rig: dict) -> None:
+    """`make demo`'s unattended operator: an FRI quality drop mid-sweep (20 % loss each way until the
+    controller ends commanding) holds the robot; the sweep is done again after a reset and a retract,
+    with the trip in the warnings, and the scan ends done with the probe lifted off."""
+    from spinemotion.control.demo import ContactSweep, EnsureCommanding
+    from spinemotion.control.steps import CalibrationCheck, LoadModel
+
+    states, emulator = rig["states"], rig["emulator"]
+    steps = [CalibrationCheck(), LoadModel(), EnsureCommanding("sweep_left_lateral"),
+             ContactSweep("left_lateral")]
+    out: list[dict] = []
+    thread = threading.Thread(target=lambda: out.append(run_scan(rig["config"], steps=steps)), daemon=True)
+    thread.start()
+    wait_state(states, lambda s: s.step == "sweep_left_lateral" and "sweep/sweep" in s.message, 40.0)
+    emulator.set_faults(monitor_loss=0.2, command_loss=0.2)
+    dropped = wait_for(lambda: rig["robot"][0].session_state != 4, 10.0)
+    emulator.set_faults(monitor_loss=0.0, command_loss=0.0)
+    assert dropped, "20 % FRI loss did not end commanding"
+    thread.join(120.0)
+    assert out, "the scan did not end"
+    summary = out[0]
+    assert summary["status"] == "done", summary
+    warnings = " ".join(summary["warnings"])
+    print("warnings:", *summary["warnings"], sep="\n  ")
+    assert "sweep_left_lateral interrupted" in warnings and "fri_session" in warnings, warnings
+    assert "re-armed with robot/cmd/reset" in warnings, warnings
+    assert summary["results"]["left_lateral"]["sweep"]["attempts"] == 2
+    assert emulator.stats()["force_R"][2] == 0.0 and probe_z(rig) > 0.16  # off the gelatin
+
+
+def test_only_an_fri_drop_is_swept_again() -> None:
+    from spinemotion.control.demo import interrupted_by_fri
+    from spinemotion.control.protocol import ScanError
+
+    assert interrupted_by_fri(ScanError("sweep_flexion failed: FRI session MONITORING_WAIT, quality FAIR",
+                                        "fri_session: FRI commanding ended by the controller"))
+    assert interrupted_by_fri(ScanError("sweep_flexion failed", "fri_link: no monitoring message for 101 ms"))
+    assert not interrupted_by_fri(ScanError("sweep_left_lateral failed: contact force 15.8 N",
+                                            "contact_force: contact force 15.8 N above 15.0 N"))
+    assert not interrupted_by_fri(ScanError("perception/cmd/sweep_stop rejected: no sweep is being recorded"))
+
+
 @pytest.mark.parametrize("ending", ["trip", "silence"])
 def test_the_live_tracking_hold_ends_when_the_robot_trips_or_falls_silent(rig_config, tmp_path, ending):
     """The hold watches the robot: a trip on scan/state, or robot/state stopping (the robot node publishes
