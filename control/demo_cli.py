@@ -87,7 +87,8 @@ def register(groups) -> None:
             keep = ("frame_to_pose_latency_p50_ms", "frame_to_pose_latency_p95_ms",
                     "frame_to_pose_latency_p99_ms", "frame_to_pose_latency_max_ms", "tracking_hz",
                     "us_frame_hz", "frames", "poses",
-                    "frames_not_tracked", "frames_not_tracked_fraction", "stages_ms", "counters", "accuracy",
+                    "frames_not_tracked", "frames_not_tracked_fraction", "stages_ms", "stages_by_node_ms",
+                    "counters", "accuracy",
                     "scan", "graph_stop_s", "exit_codes", "rss")
             result = {"source": f"live tracking through the node graph with {source}'s calibration, model "
                                 f"and registration ({duration_s:g} s)", **{k: live.get(k) for k in keep}}

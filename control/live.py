@@ -65,9 +65,13 @@ class LiveMeter:
     """Everything heard on the bus during the run, with this process's arrival times (bounded lists)."""
 
     MAX = 400_000
-    frames: list[tuple[int, int, int]] = field(default_factory=list)    # stamp, arrival, counter
-    motions: list[tuple[int, int, int]] = field(default_factory=list)   # frame stamp, arrival, counter
-    poses: list[tuple[int, int, int]] = field(default_factory=list)     # frame stamp, published, arrival
+    # the nodes' own stamps (published, received) ride along: the same host clock, and none of this
+    # process's own delay in hearing a message
+    frames: list[tuple[int, ...]] = field(default_factory=list)   # stamp, arrival, counter, published
+    motions: list[tuple[int, ...]] = field(default_factory=list)  # frame stamp, arrival, counter,
+    #                                                               received by perception, published
+    poses: list[tuple[int, ...]] = field(default_factory=list)    # frame stamp, published, arrival,
+    #                                                               motion received by fusion
     bends: list[tuple[int, int]] = field(default_factory=list)          # frame stamp, counter
     health: dict[str, list[tuple[int, int, dict]]] = field(default_factory=dict)  # node -> (t, rss, counters)
 
@@ -79,14 +83,17 @@ class LiveMeter:
         from spinemotion.msgs import BendState, NodeHealth, RegionMotion, UsFrame, VertebraPoses
 
         def on_frame(m) -> None:
-            self._keep(self.frames, (int(m.stamp_ns), time.time_ns(), int(m.frame_counter)))
+            self._keep(self.frames, (int(m.stamp_ns), time.time_ns(), int(m.frame_counter),
+                                     int(m.published_ns)))
 
         def on_motion(m) -> None:
-            self._keep(self.motions, (int(m.stamp_ns), time.time_ns(), int(m.frame_counter)))
+            self._keep(self.motions, (int(m.stamp_ns), time.time_ns(), int(m.frame_counter),
+                                      int(m.received_ns), int(m.published_ns)))
 
         def on_poses(m) -> None:
             if m.published_ns > m.stamp_ns:  # tracked (not the neutral model fusion shares at start)
-                self._keep(self.poses, (int(m.stamp_ns), int(m.published_ns), time.time_ns()))
+                self._keep(self.poses, (int(m.stamp_ns), int(m.published_ns), time.time_ns(),
+                                        int(m.received_ns)))
 
         def on_health(m) -> None:
             rows = self.health.setdefault(m.node, [])
@@ -287,6 +294,15 @@ def _delay_ms(rows: np.ndarray) -> np.ndarray:
     return (rows[:, 1] - rows[:, 0]) * 1e-6 if len(rows) else np.array([])
 
 
+def _since_stamp_ms(rows: np.ndarray, column: int) -> np.ndarray:
+    """A node's own stamp (in `column`) minus the frame's stamp, ms; rows without it (a node that
+    does not stamp, 0) are left out."""
+    if len(rows) == 0 or rows.shape[1] <= column:
+        return np.array([])
+    kept = rows[rows[:, column] > 0]
+    return (kept[:, column] - kept[:, 0]) * 1e-6
+
+
 def _in(rows: list[tuple], window: tuple[int, int] | None) -> np.ndarray:
     a = np.array(rows, dtype=np.int64).reshape(-1, len(rows[0]) if rows else 1)
     if window is None or len(a) == 0:
@@ -323,6 +339,15 @@ def live_figures(meter: LiveMeter, window: tuple[int, int] | None) -> dict:
         "grabber_to_bus": _percentiles(_delay_ms(frames)),
         "frame_to_motion": _percentiles(_delay_ms(motions)),
         "frame_to_poses_published": _percentiles(total_ms),
+    }
+    # where a frame's latency goes, by the nodes' own stamps: each figure is from the frame's stamp to
+    # that event (cumulative), so a stage's share is the step from the figure before
+    out["stages_by_node_ms"] = {
+        "grabber_published": _percentiles(_since_stamp_ms(frames, 3)),
+        "perception_received": _percentiles(_since_stamp_ms(motions, 3)),
+        "motion_published": _percentiles(_since_stamp_ms(motions, 4)),
+        "fusion_received": _percentiles(_since_stamp_ms(poses, 3)),
+        "poses_published": _percentiles(total_ms),
     }
     gaps = np.diff(bends[:, 1]) if len(bends) > 1 else np.array([])
     out["frames_not_tracked"] = int(np.sum(np.clip(gaps - 1, 0, None))) if len(gaps) else None

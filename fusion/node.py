@@ -106,7 +106,7 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     # motions are handled in this thread, not Zenoh's, in batches of the newest few: each one updates
     # the filter (and fusion/bend), only the newest of a batch is turned into vertebra poses; a slow
     # moment (the observer's table at the first motion) skips old motions instead of queueing them
-    motions: Latest[RegionMotion] = Latest(maxlen=MOTION_BATCH)
+    motions: Latest[tuple[int, RegionMotion]] = Latest(maxlen=MOTION_BATCH)  # (arrival ns, motion)
 
     def counters() -> dict[str, int]:
         return {"bad_messages": state["bad"], "motions": motions.put_count,
@@ -121,7 +121,7 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
             q, p = msg.T_R_F.orientation, msg.T_R_F.position
             state["T_R_F"] = from_quat([q.x, q.y, q.z, q.w], [p.x, p.y, p.z])
 
-        def on_motion(msg: RegionMotion, newest: bool = True) -> None:
+        def on_motion(received_ns: int, msg: RegionMotion, newest: bool = True) -> None:
             if state["loaded"] is None:
                 state["bad"] += 1
                 log.warning("fusion: dropped perception/l1_motion %d: no registration loaded "
@@ -159,6 +159,7 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
                 VertebraPoses(
                     stamp_ns=estimate.stamp_ns,
                     published_ns=time.time_ns(),
+                    received_ns=received_ns,
                     frame_id="C",
                     s=estimate.s,
                     direction=kin.direction,
@@ -197,7 +198,7 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
                                 reason=f"tracking {kin.direction} with {', '.join(kin.levels)}")
 
         bus.subscriber("robot/state", RobotState, on_state)
-        bus.subscriber("perception/l1_motion", RegionMotion, motions.put)
+        bus.subscriber("perception/l1_motion", RegionMotion, lambda m: motions.put((time.time_ns(), m)))
         bus.serve("load", TrackingModelRequest, CommandReply, on_load)
         if state["loaded"] is not None:
             publish_neutral()
@@ -206,5 +207,5 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
             runtime.status, runtime.message = "waiting", "no registration yet (fusion/cmd/load)"
         while not stop.is_set():  # checked at least every 0.2 s: the node stops well within 5 s
             batch = motions.take_all(0.2)
-            for i, msg in enumerate(batch):
-                on_motion(msg, newest=i == len(batch) - 1)
+            for i, (received_ns, msg) in enumerate(batch):
+                on_motion(received_ns, msg, newest=i == len(batch) - 1)

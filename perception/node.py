@@ -85,7 +85,9 @@ def mask_message(msg: UsFrame, result: FrameResult) -> BoneMask:
     )
 
 
-def motion_message(msg: UsFrame, result: FrameResult, level: str, method: str) -> RegionMotion:
+def motion_message(msg: UsFrame, result: FrameResult, level: str, method: str,
+                   received_ns: int = 0) -> RegionMotion:
+    """The tracked step of one frame, stamped with the frame's arrival here and its publication."""
     step = result.motion
     return RegionMotion(
         stamp_ns=msg.stamp_ns,
@@ -97,6 +99,8 @@ def motion_message(msg: UsFrame, result: FrameResult, level: str, method: str) -
         valid=step.valid,
         method=method,
         latency_s=result.latency_s,
+        received_ns=received_ns,
+        published_ns=time.time_ns(),
     )
 
 
@@ -165,7 +169,7 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
                 bus.rate_log.warning("frame", "%s: dropped frame %d: %d bytes for %dx%d", name,
                                      msg.frame_counter, len(msg.data), msg.width, msg.height)
                 return
-            frames.put((order.next_number(), msg))
+            frames.put((order.next_number(), msg, time.time_ns()))
 
         bus.subscriber("us/frame", UsFrame, on_frame)
         bus.subscriber("robot/state", RobotState, on_state)
@@ -175,7 +179,7 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
                          args=(pipeline, to_segment, lock, stop, counters, bus.rate_log)).start()
         node.status = "ok"
 
-        def handle(number: int, msg: UsFrame) -> None:
+        def handle(number: int, msg: UsFrame, received_ns: int) -> None:
             try:
                 image = decode_frame(msg)
                 with lock:
@@ -197,14 +201,13 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
             if result.segment_later:
                 to_segment.put((image, (msg.spacing_x, msg.spacing_y), int(msg.stamp_ns)))
             if result.motion is not None:  # the tracked motion first: it is what live tracking waits for
-                motions.put(
-                    motion_message(msg, result, config.perception.track_level, config.perception.flow)
-                )
+                motions.put(motion_message(msg, result, config.perception.track_level,
+                                           config.perception.flow, received_ns))
             masks.put(mask_message(msg, result))
 
         while not stop.is_set():
-            for number, msg in frames.take_all(0.2):  # oldest first
-                handle(number, msg)
+            for number, msg, received_ns in frames.take_all(0.2):  # oldest first
+                handle(number, msg, received_ns)
                 order.finish(number)
 
 

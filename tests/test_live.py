@@ -25,10 +25,13 @@ def test_figures_from_stamps_counters_and_gaps() -> None:
     meter, t0 = LiveMeter(), 1_000_000 * 10**9
     for i in range(0, 300):  # 10 s of frames at 30 Hz; every third frame tracked, 40 ms after its stamp
         stamp = t0 + i * 33 * MS
-        meter.frames.append((stamp, stamp + 2 * MS, i))
+        # the grabber publishes 1 ms after the stamp; perception receives at 3 ms, publishes at 25 ms
+        # (and one in ten at 95 ms); fusion receives the motion at 29 ms
+        meter.frames.append((stamp, stamp + 2 * MS, i, stamp + 1 * MS))
         if i % 3 == 0:
-            meter.motions.append((stamp, stamp + 30 * MS, i))
-            meter.poses.append((stamp, stamp + 40 * MS, stamp + 41 * MS))
+            done = (95 if i % 30 == 0 else 25) * MS
+            meter.motions.append((stamp, stamp + 30 * MS, i, stamp + 3 * MS, stamp + done))
+            meter.poses.append((stamp, stamp + 40 * MS, stamp + 41 * MS, stamp + 29 * MS))
             meter.bends.append((stamp, i))
     for k, (late, replies) in enumerate([(0, 0), (1, 2000)]):
         meter.health.setdefault("robot", []).append((t0 + k * 9 * 10**9, 0, {
@@ -36,6 +39,13 @@ def test_figures_from_stamps_counters_and_gaps() -> None:
     out = live_figures(meter, (t0, t0 + 299 * 33 * MS))
     assert out["frame_to_pose_latency_p50_ms"] == pytest.approx(40.0)
     assert out["stages_ms"]["grabber_to_bus"]["p95_ms"] == pytest.approx(2.0)
+    by_node = out["stages_by_node_ms"]
+    assert by_node["grabber_published"]["p50_ms"] == pytest.approx(1.0)
+    assert by_node["perception_received"]["p50_ms"] == pytest.approx(3.0)
+    assert by_node["motion_published"]["p50_ms"] == pytest.approx(25.0)
+    assert by_node["motion_published"]["max_ms"] == pytest.approx(95.0)
+    assert by_node["fusion_received"]["p95_ms"] == pytest.approx(29.0)
+    assert by_node["poses_published"]["p50_ms"] == pytest.approx(40.0)
     assert out["tracking_hz"] == pytest.approx(1000 / 99, rel=0.02)
     assert out["frames_not_tracked"] == 2 * 99
     assert out["frames_not_tracked_fraction"] == pytest.approx(2 / 3, rel=0.01)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 from spinemotion.config import RigConfig
 from spinemotion.drivers.device_node import Backoff
@@ -23,7 +24,7 @@ def frame_message(frame: GrabbedFrame, source: str) -> UsFrame:
     return UsFrame(
         stamp_ns=frame.stamp_ns, frame_counter=frame.frame_counter, device_stamp_ns=frame.device_stamp_ns,
         width=width, height=height, spacing_x=frame.spacing[0], spacing_y=frame.spacing[1],
-        data=frame.image.tobytes(), dropped=frame.dropped, source=source,
+        data=frame.image.tobytes(), dropped=frame.dropped, source=source, published_ns=time.time_ns(),
     )
 
 

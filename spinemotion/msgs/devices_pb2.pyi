@@ -68,7 +68,7 @@ class TrackerTools(_message.Message):
     def __init__(self, stamp_ns: _Optional[int] = ..., frame_number: _Optional[int] = ..., tools: _Optional[_Iterable[_Union[ToolPose, _Mapping]]] = ..., system_status: _Optional[int] = ...) -> None: ...
 
 class UsFrame(_message.Message):
-    __slots__ = ("stamp_ns", "frame_counter", "device_stamp_ns", "width", "height", "spacing_x", "spacing_y", "data", "dropped", "source")
+    __slots__ = ("stamp_ns", "frame_counter", "device_stamp_ns", "width", "height", "spacing_x", "spacing_y", "data", "dropped", "source", "published_ns")
     STAMP_NS_FIELD_NUMBER: _ClassVar[int]
     FRAME_COUNTER_FIELD_NUMBER: _ClassVar[int]
     DEVICE_STAMP_NS_FIELD_NUMBER: _ClassVar[int]
@@ -79,6 +79,7 @@ class UsFrame(_message.Message):
     DATA_FIELD_NUMBER: _ClassVar[int]
     DROPPED_FIELD_NUMBER: _ClassVar[int]
     SOURCE_FIELD_NUMBER: _ClassVar[int]
+    PUBLISHED_NS_FIELD_NUMBER: _ClassVar[int]
     stamp_ns: int
     frame_counter: int
     device_stamp_ns: int
@@ -89,7 +90,8 @@ class UsFrame(_message.Message):
     data: bytes
     dropped: int
     source: str
-    def __init__(self, stamp_ns: _Optional[int] = ..., frame_counter: _Optional[int] = ..., device_stamp_ns: _Optional[int] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., spacing_x: _Optional[float] = ..., spacing_y: _Optional[float] = ..., data: _Optional[bytes] = ..., dropped: _Optional[int] = ..., source: _Optional[str] = ...) -> None: ...
+    published_ns: int
+    def __init__(self, stamp_ns: _Optional[int] = ..., frame_counter: _Optional[int] = ..., device_stamp_ns: _Optional[int] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., spacing_x: _Optional[float] = ..., spacing_y: _Optional[float] = ..., data: _Optional[bytes] = ..., dropped: _Optional[int] = ..., source: _Optional[str] = ..., published_ns: _Optional[int] = ...) -> None: ...
 
 class BoneMask(_message.Message):
     __slots__ = ("stamp_ns", "frame_counter", "width", "height", "spacing_x", "spacing_y", "labels", "method", "latency_s")

@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from spinemotion.msgs import common_pb2 as spinemotion_dot_msgs_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1dspinemotion/msgs/fusion.proto\x12\x10spinemotion.msgs\x1a\x1dspinemotion/msgs/common.proto\"\x8a\x01\n\tBendState\x12\x10\n\x08stamp_ns\x18\x01 \x01(\x04\x12\x11\n\tdirection\x18\x02 \x01(\t\x12\t\n\x01s\x18\x03 \x01(\x01\x12\x0e\n\x06s_rate\x18\x04 \x01(\x01\x12\x10\n\x08variance\x18\x05 \x01(\x01\x12\x14\n\x0c\x64isplacement\x18\x06 \x01(\x01\x12\x15\n\rframe_counter\x18\x07 \x01(\x04\"D\n\x0cVertebraPose\x12\r\n\x05level\x18\x01 \x01(\t\x12%\n\x05T_C_L\x18\x02 \x01(\x0b\x32\x16.spinemotion.msgs.Pose\"\x9a\x01\n\rVertebraPoses\x12\x10\n\x08stamp_ns\x18\x01 \x01(\x04\x12\x14\n\x0cpublished_ns\x18\x02 \x01(\x04\x12\x10\n\x08\x66rame_id\x18\x03 \x01(\t\x12\x31\n\tvertebrae\x18\x04 \x03(\x0b\x32\x1e.spinemotion.msgs.VertebraPose\x12\t\n\x01s\x18\x05 \x01(\x01\x12\x11\n\tdirection\x18\x06 \x01(\t\"\xb2\x01\n\tScanState\x12\x10\n\x08stamp_ns\x18\x01 \x01(\x04\x12\x0c\n\x04step\x18\x02 \x01(\t\x12\x0e\n\x06status\x18\x03 \x01(\t\x12\x10\n\x08progress\x18\x04 \x01(\x01\x12\x18\n\x10overall_progress\x18\x05 \x01(\x01\x12\x11\n\tdirection\x18\x06 \x01(\t\x12\x10\n\x08warnings\x18\x07 \x03(\t\x12\x13\n\x0btrip_reason\x18\x08 \x01(\t\x12\x0f\n\x07message\x18\t \x01(\t\"Q\n\x14TrackingModelRequest\x12\x10\n\x08stamp_ns\x18\x01 \x01(\x04\x12\x11\n\tmodel_dir\x18\x02 \x01(\t\x12\x14\n\x0cregistration\x18\x03 \x01(\tb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1dspinemotion/msgs/fusion.proto\x12\x10spinemotion.msgs\x1a\x1dspinemotion/msgs/common.proto\"\x8a\x01\n\tBendState\x12\x10\n\x08stamp_ns\x18\x01 \x01(\x04\x12\x11\n\tdirection\x18\x02 \x01(\t\x12\t\n\x01s\x18\x03 \x01(\x01\x12\x0e\n\x06s_rate\x18\x04 \x01(\x01\x12\x10\n\x08variance\x18\x05 \x01(\x01\x12\x14\n\x0c\x64isplacement\x18\x06 \x01(\x01\x12\x15\n\rframe_counter\x18\x07 \x01(\x04\"D\n\x0cVertebraPose\x12\r\n\x05level\x18\x01 \x01(\t\x12%\n\x05T_C_L\x18\x02 \x01(\x0b\x32\x16.spinemotion.msgs.Pose\"\xaf\x01\n\rVertebraPoses\x12\x10\n\x08stamp_ns\x18\x01 \x01(\x04\x12\x14\n\x0cpublished_ns\x18\x02 \x01(\x04\x12\x10\n\x08\x66rame_id\x18\x03 \x01(\t\x12\x31\n\tvertebrae\x18\x04 \x03(\x0b\x32\x1e.spinemotion.msgs.VertebraPose\x12\t\n\x01s\x18\x05 \x01(\x01\x12\x11\n\tdirection\x18\x06 \x01(\t\x12\x13\n\x0breceived_ns\x18\x07 \x01(\x04\"\xb2\x01\n\tScanState\x12\x10\n\x08stamp_ns\x18\x01 \x01(\x04\x12\x0c\n\x04step\x18\x02 \x01(\t\x12\x0e\n\x06status\x18\x03 \x01(\t\x12\x10\n\x08progress\x18\x04 \x01(\x01\x12\x18\n\x10overall_progress\x18\x05 \x01(\x01\x12\x11\n\tdirection\x18\x06 \x01(\t\x12\x10\n\x08warnings\x18\x07 \x03(\t\x12\x13\n\x0btrip_reason\x18\x08 \x01(\t\x12\x0f\n\x07message\x18\t \x01(\t\"Q\n\x14TrackingModelRequest\x12\x10\n\x08stamp_ns\x18\x01 \x01(\x04\x12\x11\n\tmodel_dir\x18\x02 \x01(\t\x12\x14\n\x0cregistration\x18\x03 \x01(\tb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -37,9 +37,9 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_VERTEBRAPOSE']._serialized_start=223
   _globals['_VERTEBRAPOSE']._serialized_end=291
   _globals['_VERTEBRAPOSES']._serialized_start=294
-  _globals['_VERTEBRAPOSES']._serialized_end=448
-  _globals['_SCANSTATE']._serialized_start=451
-  _globals['_SCANSTATE']._serialized_end=629
-  _globals['_TRACKINGMODELREQUEST']._serialized_start=631
-  _globals['_TRACKINGMODELREQUEST']._serialized_end=712
+  _globals['_VERTEBRAPOSES']._serialized_end=469
+  _globals['_SCANSTATE']._serialized_start=472
+  _globals['_SCANSTATE']._serialized_end=650
+  _globals['_TRACKINGMODELREQUEST']._serialized_start=652
+  _globals['_TRACKINGMODELREQUEST']._serialized_end=733
 # @@protoc_insertion_point(module_scope)

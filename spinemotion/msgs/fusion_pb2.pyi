@@ -34,20 +34,22 @@ class VertebraPose(_message.Message):
     def __init__(self, level: _Optional[str] = ..., T_C_L: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ...) -> None: ...
 
 class VertebraPoses(_message.Message):
-    __slots__ = ("stamp_ns", "published_ns", "frame_id", "vertebrae", "s", "direction")
+    __slots__ = ("stamp_ns", "published_ns", "frame_id", "vertebrae", "s", "direction", "received_ns")
     STAMP_NS_FIELD_NUMBER: _ClassVar[int]
     PUBLISHED_NS_FIELD_NUMBER: _ClassVar[int]
     FRAME_ID_FIELD_NUMBER: _ClassVar[int]
     VERTEBRAE_FIELD_NUMBER: _ClassVar[int]
     S_FIELD_NUMBER: _ClassVar[int]
     DIRECTION_FIELD_NUMBER: _ClassVar[int]
+    RECEIVED_NS_FIELD_NUMBER: _ClassVar[int]
     stamp_ns: int
     published_ns: int
     frame_id: str
     vertebrae: _containers.RepeatedCompositeFieldContainer[VertebraPose]
     s: float
     direction: str
-    def __init__(self, stamp_ns: _Optional[int] = ..., published_ns: _Optional[int] = ..., frame_id: _Optional[str] = ..., vertebrae: _Optional[_Iterable[_Union[VertebraPose, _Mapping]]] = ..., s: _Optional[float] = ..., direction: _Optional[str] = ...) -> None: ...
+    received_ns: int
+    def __init__(self, stamp_ns: _Optional[int] = ..., published_ns: _Optional[int] = ..., frame_id: _Optional[str] = ..., vertebrae: _Optional[_Iterable[_Union[VertebraPose, _Mapping]]] = ..., s: _Optional[float] = ..., direction: _Optional[str] = ..., received_ns: _Optional[int] = ...) -> None: ...
 
 class ScanState(_message.Message):
     __slots__ = ("stamp_ns", "step", "status", "progress", "overall_progress", "direction", "warnings", "trip_reason", "message")

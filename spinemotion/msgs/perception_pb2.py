@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from spinemotion.msgs import common_pb2 as spinemotion_dot_msgs_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n!spinemotion/msgs/perception.proto\x12\x10spinemotion.msgs\x1a\x1dspinemotion/msgs/common.proto\"\xdb\x01\n\x0cRegionMotion\x12\x10\n\x08stamp_ns\x18\x01 \x01(\x04\x12\x15\n\rframe_counter\x18\x02 \x01(\x04\x12\r\n\x05level\x18\x03 \x01(\t\x12\'\n\x04step\x18\x04 \x01(\x0b\x32\x19.spinemotion.msgs.Vector3\x12(\n\x05total\x18\x05 \x01(\x0b\x32\x19.spinemotion.msgs.Vector3\x12\x0e\n\x06pixels\x18\x06 \x01(\r\x12\r\n\x05valid\x18\x07 \x01(\x08\x12\x0e\n\x06method\x18\x08 \x01(\t\x12\x11\n\tlatency_s\x18\t \x01(\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n!spinemotion/msgs/perception.proto\x12\x10spinemotion.msgs\x1a\x1dspinemotion/msgs/common.proto\"\x86\x02\n\x0cRegionMotion\x12\x10\n\x08stamp_ns\x18\x01 \x01(\x04\x12\x15\n\rframe_counter\x18\x02 \x01(\x04\x12\r\n\x05level\x18\x03 \x01(\t\x12\'\n\x04step\x18\x04 \x01(\x0b\x32\x19.spinemotion.msgs.Vector3\x12(\n\x05total\x18\x05 \x01(\x0b\x32\x19.spinemotion.msgs.Vector3\x12\x0e\n\x06pixels\x18\x06 \x01(\r\x12\r\n\x05valid\x18\x07 \x01(\x08\x12\x0e\n\x06method\x18\x08 \x01(\t\x12\x11\n\tlatency_s\x18\t \x01(\x01\x12\x13\n\x0breceived_ns\x18\n \x01(\x04\x12\x14\n\x0cpublished_ns\x18\x0b \x01(\x04\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,5 +33,5 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'spinemotion.msgs.perception
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_REGIONMOTION']._serialized_start=87
-  _globals['_REGIONMOTION']._serialized_end=306
+  _globals['_REGIONMOTION']._serialized_end=349
 # @@protoc_insertion_point(module_scope)
