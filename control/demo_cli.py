@@ -156,7 +156,10 @@ def register(groups) -> None:
                          "heap_trims": live["recorder_heap_trims"]},
             "tracking_hz": live["tracking_hz"], "us_frame_hz": live["us_frame_hz"],
             "track_reanchors": live["counters"]["perception"]["track_reanchors"],  # the tracker's anchor
+            "frame_to_pose_latency_p50_ms": live["frame_to_pose_latency_p50_ms"],
+            "frame_to_pose_latency_p95_ms": live["frame_to_pose_latency_p95_ms"],
             "frame_to_pose_latency_p99_ms": live["frame_to_pose_latency_p99_ms"],
+            "stages_by_node_ms": live["stages_by_node_ms"],
             "per_minute": live["per_minute"], "accuracy": live.get("accuracy"), "scan": live["scan"],
             "graph_stop_s": live["graph_stop_s"], "exit_codes": live["exit_codes"],
             "fri_rearms": sum("re-armed" in w for w in (live["scan"].get("warnings") or [])),

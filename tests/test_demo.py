@@ -100,6 +100,9 @@ def test_short_soak_measures_memory_fri_drops_and_latency(demo, tmp_path: Path) 
     assert isinstance(soak["track_reanchors"], int), soak.get("track_reanchors")
     assert 0 < soak["per_minute"][0]["error_median_mm"] < 10, soak["per_minute"]  # scored by the truth
     assert soak["frame_to_pose_latency_p99_ms"] > 0 and soak["graph_stop_s"] < 10
+    stages = soak["stages_by_node_ms"]  # stamped by the grabber, perception and fusion themselves
+    assert all(stages[k]["p50_ms"] > 0 for k in stages), stages
+    assert stages["grabber_published"]["p50_ms"] < stages["poses_published"]["p50_ms"], stages
     assert set(soak["recorder"]) == {"recorded", "dropped", "max_queued_kb", "heap_trims"}, soak["recorder"]
     assert not {n: c for n, c in soak["exit_codes"].items() if c != 0}, soak["exit_codes"]
 
