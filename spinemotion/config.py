@@ -205,7 +205,7 @@ class PerceptionConfig(Section):
     dis_preset: Literal["medium", "fast", "ultrafast"] = "medium"  # OpenCV DIS: medium is the baseline
     raft_model: Path | None = None
     track_level: str = "L1"                    # the vertebra the probe holds during live tracking
-    track_segment_every: int = Field(2, ge=1)  # live tracking: U-Net every k-th frame, flow moves the mask
+    track_segment_every: int = Field(3, ge=1)  # live tracking: U-Net every k-th frame, flow moves the mask
     voxel_size: float = Field(0.5e-3, gt=0)    # m, compounded volume
     compounding: Literal["mean", "max"] = "max"
     fill_holes: bool = True
