@@ -135,7 +135,7 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     cv2.setNumThreads(config.perception.threads)  # DIS's pool would spin beside the graph's other nodes
     pipeline = PerceptionPipeline(config.perception, chain_from_config(config.calibration))
     pipeline.segment_in_background = True  # `_segment_tracked_frames` below
-    frames: Latest[tuple[int, UsFrame]] = Latest(FRAME_BACKLOG)
+    frames: Latest[tuple[int, UsFrame, int]] = Latest(FRAME_BACKLOG)  # (arrival number, frame, arrival ns)
     order = FrameOrder()
     to_segment: Latest[tuple[np.ndarray, tuple[float, float], int]] = Latest()
     models: Latest[dict[str, np.ndarray]] = Latest()
