@@ -65,6 +65,10 @@ def register(groups) -> None:
                                          "one-direction demo runs first."),
         duration_s: float = typer.Option(20.0, "--duration", help="Seconds of live tracking measured."),
         out: Path = typer.Option(Path("runs/bench-pipeline"), "--out", help="Folder of the run."),
+        base_config: Path | None = typer.Option(None, "--base-config",
+                                                help="Rig config the fresh graph runs with, as demo --config "
+                                                     "(default: configs/mock.yaml); the source's own "
+                                                     "rig.yaml settings are not used."),
     ) -> None:
         """Frame (grabber stamp) -> vertebra poses published: latency p50/p95 per stage, rate, drops."""
         import os
@@ -81,20 +85,21 @@ def register(groups) -> None:
             figures = measure_pipeline(load_config(config), duration_s)
             result = {"source": f"running graph ({config})", **figures}
         elif (source / "rig.yaml").exists():
-            opts = LiveOptions(source=source, out=out, duration_s=duration_s, rig="benchpipeline",
-                               rss_period_s=2.0)
+            opts = LiveOptions(source=source, base_config=base_config, out=out, duration_s=duration_s,
+                               rig="benchpipeline", rss_period_s=2.0)
             live = run_live(opts, lambda msg: typer.echo(msg, err=True), stop)
             keep = ("frame_to_pose_latency_p50_ms", "frame_to_pose_latency_p95_ms",
                     "frame_to_pose_latency_p99_ms", "frame_to_pose_latency_max_ms", "tracking_hz",
                     "us_frame_hz", "frames", "poses",
                     "frames_not_tracked", "frames_not_tracked_fraction", "stages_ms", "stages_by_node_ms",
                     "counters", "accuracy",
-                    "scan", "graph_stop_s", "exit_codes", "rss")
+                    "scan", "graph_stop_s", "exit_codes", "rss", "base_config")
             result = {"source": f"live tracking through the node graph with {source}'s calibration, model "
                                 f"and registration ({duration_s:g} s)", **{k: live.get(k) for k in keep}}
         else:
-            run = run_demo(DemoOptions(out=out, directions=["left_lateral"], tracking_duration_s=duration_s,
-                                       free_ports=True, rig="benchpipeline"), stop=stop)
+            run = run_demo(DemoOptions(out=out, base_config=base_config, directions=["left_lateral"],
+                                       tracking_duration_s=duration_s, free_ports=True, rig="benchpipeline"),
+                           stop=stop)
             tracking = run.results.get("tracking", {})
             keys = ("frame_to_pose_latency_p50_ms", "frame_to_pose_latency_p95_ms",
                     "frame_to_pose_latency_max_ms", "tracking_hz", "dropped_frames", "poses_messages")
@@ -120,6 +125,10 @@ def register(groups) -> None:
                                     help="A finished demo run: its calibration, model and registration."),
         out: Path = typer.Option(Path("runs/soak"), "--out", help="Folder of the run (logs, MCAP)."),
         record: bool = typer.Option(True, "--record/--no-record", help="Run the recorder node, as the demo."),
+        base_config: Path | None = typer.Option(None, "--base-config",
+                                                help="Rig config the fresh graph runs with, as demo --config "
+                                                     "(default: configs/mock.yaml); the source's own "
+                                                     "rig.yaml settings are not used."),
     ) -> None:
         """The demo's live tracking for N minutes: per-node memory growth, FRI late fraction, frame drops,
         latency p99 per minute. Goals: growth <= 20 MB per node, late fraction <= 0.001, no drops."""
@@ -132,8 +141,8 @@ def register(groups) -> None:
         load_before = os.getloadavg()
         stop = stop_on_signals()  # SIGINT/SIGTERM end the soak and stop its graph; figures so far are kept
         period = min(10.0, max(1.0, minutes * 60.0 / 20.0))
-        opts = LiveOptions(source=source, out=out, duration_s=minutes * 60.0, rig="soak", record=record,
-                           rss_period_s=period)
+        opts = LiveOptions(source=source, base_config=base_config, out=out, duration_s=minutes * 60.0,
+                           rig="soak", record=record, rss_period_s=period)
         live = run_live(opts, lambda msg: typer.echo(msg, err=True), stop)
         growth = {n: r["growth_mb"] for n, r in live["rss"].items()}
         drops = {"grabber_lost": live["counters"]["us"]["us_dropped"],
@@ -146,7 +155,7 @@ def register(groups) -> None:
                   "grabber_delivered": live["counters"]["us"]["us_frames"],
                   "window_s": live["window_s"]}
         result = {
-            "minutes": minutes, "source": str(source),
+            "minutes": minutes, "source": str(source), "base_config": live["base_config"],
             "memory": live["rss"], "memory_warmup_s": live["rss_warmup_s"],
             "max_growth_mb": max(growth.values()) if growth else None,
             "max_anon_growth_mb": max((r["anon_growth_mb"] for r in live["rss"].values()), default=None),

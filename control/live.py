@@ -52,6 +52,8 @@ class LiveOptions:
     """What a live-tracking run varies."""
 
     source: Path = Path("runs/demo")     # a finished demo run: calibration, model, registration
+    base_config: Path | None = None      # the rig the fresh graph runs (default configs/mock.yaml), as
+    #                                      the demo's --config: the source gives no settings of its own
     out: Path = Path("runs/live")
     duration_s: float = 20.0
     rig: str = "live"
@@ -113,7 +115,11 @@ class LiveMeter:
 # -- the run -------------------------------------------------------------------------------------------
 
 def live_config(opts: LiveOptions, out: Path):
-    """The demo's rig config for this run, with the source run's calibration, model and registration."""
+    """The demo's rig config for this run, with the source run's calibration, model and registration.
+
+    Every setting (perception, fusion, nodes' args) comes from `opts.base_config`, as for a demo, and
+    not from the source's rig.yaml: that file freezes the defaults of the code that made it, and a
+    source kept for comparing builds would otherwise measure its own build's settings."""
     from spinemotion.config import load_config
     from spinemotion.control.demo import DemoOptions, derived_config
 
@@ -129,9 +135,12 @@ def live_config(opts: LiveOptions, out: Path):
     missing += [name for name in ("T_C_O", "T_O_R", "T_F_U") if getattr(src.calibration, name) is None]
     if missing:
         raise ConfigError(f"{source}: a finished demo run needs {', '.join(map(str, missing))}")
+    if opts.base_config is not None and not Path(opts.base_config).is_file():
+        raise ConfigError(f"{opts.base_config}: base rig config not found")
     config = derived_config(DemoOptions(out=out, anatomy=src.phantom.anatomy, seed=src.phantom.seed,
-                                        directions=[direction], tracking_duration_s=opts.duration_s,
-                                        rig=opts.rig, free_ports=True), out)
+                                        base_config=opts.base_config, directions=[direction],
+                                        tracking_duration_s=opts.duration_s, rig=opts.rig,
+                                        free_ports=True), out)
     if not opts.record:
         config.nodes = [spec for spec in config.nodes if spec.name != "recorder"]
     (out / "calibration").mkdir(parents=True, exist_ok=True)
@@ -262,7 +271,8 @@ def run_live(opts: LiveOptions, progress: Callable[[str], None] | None = None,
     window = _window(collector, "live_tracking") if collector is not None else None
     result = {
         "scan": {k: summary.get(k) for k in ("status", "message", "trip_reason", "warnings")},
-        "source": str(Path(opts.source).resolve()), "duration_s": opts.duration_s,
+        "source": str(Path(opts.source).resolve()), "base_config": _base_config_name(opts.base_config),
+        "duration_s": opts.duration_s,
         "exit_codes": exit_codes, "graph_stop_s": round(stop_s, 2),
         **live_figures(meter, window),
         "rss": rss.figures(window, warmup_s=min(60.0, 0.1 * opts.duration_s)),
@@ -278,6 +288,15 @@ def run_live(opts: LiveOptions, progress: Callable[[str], None] | None = None,
         result["accuracy"] = {"error": f"{type(err).__name__}: {err}"}
     (out / "live.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
     return result
+
+
+def _base_config_name(base: Path | None) -> str:
+    from spinemotion.cli import default_config_path
+
+    if base is not None:
+        return str(Path(base).resolve())
+    default = default_config_path()
+    return str(default) if default is not None else "the in-code mock rig"
 
 
 # -- the figures -----------------------------------------------------------------------------------------

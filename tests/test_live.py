@@ -108,3 +108,50 @@ def test_proc_samples_of_a_live_process_and_its_figures() -> None:
     fig = sampler.figures(None)["child"]
     assert fig["growth_mb"] >= 30 and fig["slope_mb_per_min"] > 0 and fig["cpu_percent"] > 0, fig
     assert fig["anon_growth_mb"] >= 30 and fig["anon_slope_mb_per_min"] > 0, fig  # a heap allocation
+
+
+def _finished_demo_run(root, track_segment_every: int):
+    """A source as a finished demo leaves it, as far as live_config reads it: rig.yaml, calibration,
+    the tracked direction's registration and the model's frames.json (contents are not read here)."""
+    from spinemotion.config import dump_config
+    from spinemotion.control.demo import DemoOptions, derived_config
+
+    config = derived_config(DemoOptions(out=root, directions=["left_lateral"], free_ports=True), root)
+    config.perception.track_segment_every = track_segment_every  # the source build's own setting
+    for name in ("T_C_O", "T_O_R", "T_F_U"):
+        path = root / "calibration" / f"{name}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("{}")
+        setattr(config.calibration, name, path)
+    (root / "scan").mkdir()
+    (root / "scan" / "registration_left_lateral.json").write_text("{}")
+    (root / "model").mkdir()
+    (root / "model" / "frames.json").write_text("{}")
+    (root / "rig.yaml").write_text(dump_config(config))
+    return root
+
+
+def test_a_live_run_takes_its_settings_from_the_base_config_not_the_source(tmp_path) -> None:
+    """bench pipeline/soak --source DIR [--base-config FILE]: DIR lends its calibration, model and
+    registration; the rig's settings are configs/mock.yaml's, or FILE's when given."""
+    from spinemotion.config import dump_config, load_config
+    from spinemotion.control.live import LiveOptions, live_config
+    from spinemotion.errors import ConfigError
+
+    source = _finished_demo_run(tmp_path / "source", track_segment_every=7)
+    default = live_config(LiveOptions(source=source), tmp_path / "a")
+    mock = load_config("configs/mock.yaml")
+    assert default.perception.track_segment_every == mock.perception.track_segment_every
+    assert default.calibration.T_F_U == tmp_path / "a" / "calibration" / "T_F_U.json"
+    registration = tmp_path / "a" / "scan" / "registration_left_lateral.json"
+    assert default.fusion.registrations == {"left_lateral": registration}
+
+    base = mock
+    base.perception.track_segment_every = 5
+    (tmp_path / "base.yaml").write_text(dump_config(base))
+    chosen = live_config(LiveOptions(source=source, base_config=tmp_path / "base.yaml"), tmp_path / "b")
+    assert chosen.perception.track_segment_every == 5
+    assert chosen.zenoh.hub != default.zenoh.hub  # still its own loopback endpoints
+
+    with pytest.raises(ConfigError, match=r"missing\.yaml: base rig config not found"):
+        live_config(LiveOptions(source=source, base_config=tmp_path / "missing.yaml"), tmp_path / "c")
