@@ -76,6 +76,12 @@ scan:
   contact_force: 5.0
   unattended: true
 
+perception:
+  # live tracking's DIS (medium) with patches every 4 px instead of 3: the flow, most of a tracked
+  # frame's time, takes ~3/4 of its time on CI's 2 shared cores; six swings of a hold (eval hold)
+  # tracks as well, 2 s bends (eval flow) 8 % worse (perception/README.md). A real rig: leave it out.
+  dis_patch_stride: 4
+
 safety:
   max_contact_force: 15.0
   workspace_min: [0.2, -0.5, 0.0]

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from spinemotion.config import PerceptionConfig
+from spinemotion.config import PerceptionConfig, load_config
 from spinemotion.errors import DeviceInitError, ProtocolError
 from spinemotion.perception.flow import DisFlow, DisplacementTracker, get_flow, region_displacement
 from spinemotion.perception.flow.raft import RaftFlow
@@ -64,6 +64,22 @@ def test_the_dis_preset_comes_from_the_config():
     assert get_flow(PerceptionConfig(dis_preset="fast"), "dis").preset == "fast"
     with pytest.raises(ValueError, match="dis_preset"):
         PerceptionConfig(dis_preset="slow")
+
+
+def test_the_dis_patch_stride_comes_from_the_config_and_changes_the_flow():
+    """The preset's own stride by default (medium's 3: the baseline RAFT is judged by); the mock
+    rig's 4. Both follow a shift, with different flows."""
+    preset = get_flow(PerceptionConfig(), "dis")
+    mock = get_flow(load_config("configs/mock.yaml").perception, "dis")
+    assert (preset.patch_stride, mock.patch_stride) == (3, 4)
+    tex = speckle(np.random.default_rng(7))
+    a, b = shifted(tex, 0, 0), shifted(tex, 1.5, -2.0)
+    flows = [np.median(f.flow(a, b)[30:-30, 30:-30].reshape(-1, 2), axis=0) for f in (preset, mock)]
+    for dx, dy in flows:
+        assert dx == pytest.approx(1.5, abs=0.2) and dy == pytest.approx(-2.0, abs=0.2)
+    assert not np.array_equal(preset.flow(a, b), mock.flow(a, b))  # the setting reaches OpenCV
+    with pytest.raises(ValueError, match=r"patch stride 9 outside 1\.\.8"):
+        DisFlow("medium", patch_stride=9)
 
 
 def test_flow_refuses_mismatched_frames():

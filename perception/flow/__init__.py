@@ -18,7 +18,7 @@ def get_flow(config: PerceptionConfig, method: str | None = None) -> FlowEstimat
     """The flow estimator the config names ("raft" or "dis")."""
     method = method or config.flow
     if method == "dis":
-        return DisFlow(config.dis_preset)
+        return DisFlow(config.dis_preset, config.dis_patch_stride)
     if method == "raft":
         from spinemotion.perception.flow.raft import RaftFlow
 
