@@ -6,6 +6,9 @@ from pathlib import Path
 
 import typer
 
+BASE_CONFIG_HELP = ("Rig config the fresh graph runs with, as demo --config (default: configs/mock.yaml); "
+                    "the source's own rig.yaml settings are not used.")
+
 
 def register(groups) -> None:
     @groups.root.command("demo")
@@ -65,10 +68,7 @@ def register(groups) -> None:
                                          "one-direction demo runs first."),
         duration_s: float = typer.Option(20.0, "--duration", help="Seconds of live tracking measured."),
         out: Path = typer.Option(Path("runs/bench-pipeline"), "--out", help="Folder of the run."),
-        base_config: Path | None = typer.Option(None, "--base-config",
-                                                help="Rig config the fresh graph runs with, as demo --config "
-                                                     "(default: configs/mock.yaml); the source's own "
-                                                     "rig.yaml settings are not used."),
+        base_config: Path | None = typer.Option(None, "--base-config", help=BASE_CONFIG_HELP),
     ) -> None:
         """Frame (grabber stamp) -> vertebra poses published: latency p50/p95 per stage, rate, drops."""
         import os
@@ -93,7 +93,7 @@ def register(groups) -> None:
                     "us_frame_hz", "frames", "poses",
                     "frames_not_tracked", "frames_not_tracked_fraction", "stages_ms", "stages_by_node_ms",
                     "counters", "accuracy",
-                    "scan", "graph_stop_s", "exit_codes", "rss", "base_config")
+                    "scan", "graph_stop_s", "exit_codes", "rss", "base_config", "speed_probe")
             result = {"source": f"live tracking through the node graph with {source}'s calibration, model "
                                 f"and registration ({duration_s:g} s)", **{k: live.get(k) for k in keep}}
         else:
@@ -125,10 +125,7 @@ def register(groups) -> None:
                                     help="A finished demo run: its calibration, model and registration."),
         out: Path = typer.Option(Path("runs/soak"), "--out", help="Folder of the run (logs, MCAP)."),
         record: bool = typer.Option(True, "--record/--no-record", help="Run the recorder node, as the demo."),
-        base_config: Path | None = typer.Option(None, "--base-config",
-                                                help="Rig config the fresh graph runs with, as demo --config "
-                                                     "(default: configs/mock.yaml); the source's own "
-                                                     "rig.yaml settings are not used."),
+        base_config: Path | None = typer.Option(None, "--base-config", help=BASE_CONFIG_HELP),
     ) -> None:
         """The demo's live tracking for N minutes: per-node memory growth, FRI late fraction, frame drops,
         latency p99 per minute. Goals: growth <= 20 MB per node, late fraction <= 0.001, no drops."""
@@ -157,6 +154,7 @@ def register(groups) -> None:
         result = {
             "minutes": minutes, "source": str(source), "base_config": live["base_config"],
             "memory": live["rss"], "memory_warmup_s": live["rss_warmup_s"],
+            "speed_probe": live["speed_probe"],  # the machine's speed: runs compare at a similar figure
             "max_growth_mb": max(growth.values()) if growth else None,
             "max_anon_growth_mb": max((r["anon_growth_mb"] for r in live["rss"].values()), default=None),
             "fri_late_fraction": live["fri_late_fraction"], "fri_lost_fraction": live["fri_lost_fraction"],

@@ -238,7 +238,7 @@ def run_live(opts: LiveOptions, progress: Callable[[str], None] | None = None,
     config = live_config(opts, out)
     run = DemoRun(out, config, out / "rig.yaml")
     write_config(run)
-    meter, rss = LiveMeter(), RssSampler()
+    meter, rss, speed = LiveMeter(), RssSampler(), SpeedProbe()
     launcher = bus = collector = None
     summary: dict = {}
     subs: list = []
@@ -252,10 +252,12 @@ def run_live(opts: LiveOptions, progress: Callable[[str], None] | None = None,
         collector = Collector(bus, config.rig)
         subs = meter.subscribe(bus, config.rig)
         rss.start({name: node.process.pid for name, node in launcher.nodes.items()}, opts.rss_period_s)
+        speed.start()
         say(f"graph up after {time.monotonic() - started:.0f} s; live tracking for {opts.duration_s:g} s")
         summary = run_scan(config, stop, live_steps(), out / "scan", bus)
     finally:
         rss.stop()
+        speed.stop()
         for sub in subs:
             sub.undeclare()
         if collector is not None:
@@ -277,7 +279,11 @@ def run_live(opts: LiveOptions, progress: Callable[[str], None] | None = None,
         **live_figures(meter, window),
         "rss": rss.figures(window, warmup_s=min(60.0, 0.1 * opts.duration_s)),
         "rss_warmup_s": min(60.0, 0.1 * opts.duration_s),
+        "speed_probe": speed.figures(window),
     }
+    tracked = _in(meter.poses, window)
+    if len(tracked):
+        speed.per_minute(result["per_minute"], int(tracked[0, 0]))
     try:
         # four sampled poses a minute (at least the demo's 16): enough to see a long hold drift
         samples = max(16, round(opts.duration_s / 15))
@@ -482,6 +488,64 @@ class RssSampler:
                          "samples": len(a),
                          "cpu_percent": round(100.0 * (a[-1, 2] - a[0, 2]) / max(1, a[-1, 0] - a[0, 0]), 1)}
         return out
+
+
+class SpeedProbe:
+    """How fast the machine ran: the CPU time of one fixed piece of numpy work, every `period_s`.
+
+    The shared VM's speed swings from one run to the next (the same nodes take 155 or 190 % of a
+    core for the same frames) without any steal time in /proc/stat, so two runs compare fairly only
+    at a similar probe time. The work is single-threaded numpy (no pool to share), timed in this
+    thread's CPU time, so waiting for a core does not count; the least of three repeats is kept."""
+
+    def __init__(self) -> None:
+        rng = np.random.default_rng(0)
+        self._values = rng.standard_normal(100_000)
+        self._image = rng.random((256, 256)).astype(np.float32)
+        self.samples: list[tuple[int, float]] = []  # (time ns, ms)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def work_ms(self) -> float:
+        best = np.inf
+        for _ in range(3):
+            start = time.thread_time_ns()
+            np.sort(self._values)
+            for _ in range(4):
+                np.log10(np.maximum(self._image, np.float32(1e-6)))
+                np.sqrt(self._image * self._image + self._image)
+            best = min(best, (time.thread_time_ns() - start) / 1e6)
+        return float(best)
+
+    def start(self, period_s: float = 5.0) -> None:
+        def loop() -> None:
+            while len(self.samples) < 100_000:
+                self.samples.append((time.time_ns(), self.work_ms()))
+                if self._stop.wait(period_s):
+                    return
+
+        self._thread = threading.Thread(target=loop, name="speed-probe", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+    def figures(self, window: tuple[int, int] | None) -> dict:
+        """The probe's median, least and most over the window (ms; lower is a faster machine)."""
+        ms = np.array([v for t, v in self.samples if window is None or window[0] <= t <= window[1]])
+        if len(ms) == 0:
+            return {"samples": 0}
+        return {"samples": len(ms), "p50_ms": round(float(np.median(ms)), 2),
+                "min_ms": round(float(ms.min()), 2), "max_ms": round(float(ms.max()), 2)}
+
+    def per_minute(self, rows: list[dict], t0_ns: int) -> None:
+        """Adds `speed_probe_ms` (the median) to each per-minute row that started at `t0_ns`."""
+        for k, row in enumerate(rows):
+            lo, hi = t0_ns + int(k * 60e9), t0_ns + int((k + 1) * 60e9)
+            ms = [v for t, v in self.samples if lo <= t < hi]
+            row["speed_probe_ms"] = round(float(np.median(ms)), 2) if ms else None
 
 
 def _slope_mb_per_min(minutes: np.ndarray, nbytes: np.ndarray) -> float:

@@ -203,8 +203,9 @@ class PerceptionConfig(Section):
     bone_threshold: float = Field(0.5, gt=0, lt=1)
     flow: Literal["raft", "dis"] = "dis"       # measured better than the committed RAFT (its model card)
     dis_preset: Literal["medium", "fast", "ultrafast"] = "medium"  # OpenCV DIS: medium is the baseline
-    # overrides the preset's patch stride (None: the preset's own, medium 3); the mock rig sets 4
-    dis_patch_stride: int | None = Field(None, ge=1, le=16)
+    # overrides the preset's patch stride (None: the preset's own, medium 3); the mock rig sets 4.
+    # Every preset's patches are 8 px, and a stride beyond that would leave pixels out
+    dis_patch_stride: int | None = Field(None, ge=1, le=8)
     raft_model: Path | None = None
     track_level: str = "L1"                    # the vertebra the probe holds during live tracking
     track_segment_every: int = Field(3, ge=1)  # live tracking: U-Net every k-th frame, flow moves the mask

@@ -11,6 +11,7 @@ import pytest
 from spinemotion.control.live import (
     LiveMeter,
     RssSampler,
+    SpeedProbe,
     add_error_per_minute,
     live_figures,
     per_minute,
@@ -155,3 +156,20 @@ def test_a_live_run_takes_its_settings_from_the_base_config_not_the_source(tmp_p
 
     with pytest.raises(ConfigError, match=r"missing\.yaml: base rig config not found"):
         live_config(LiveOptions(source=source, base_config=tmp_path / "missing.yaml"), tmp_path / "c")
+
+
+def test_the_speed_probe_times_its_work_and_reports_it_per_window_and_minute() -> None:
+    """The probe's own timing is real CPU time; its figures keep to the window and the minutes."""
+    speed = SpeedProbe()
+    assert 0.1 < speed.work_ms() < 1000.0
+    speed.start(period_s=0.01)
+    time.sleep(0.2)
+    speed.stop()
+    assert len(speed.samples) >= 3 and all(ms > 0 for _, ms in speed.samples)
+    t0 = 5 * 60 * 10**9
+    speed.samples = [(t0 + k * 10**10, ms) for k, ms in enumerate([4.0, 4.0, 9.0, 5.0, 6.0, 7.0, 20.0])]
+    assert speed.figures((t0, t0 + 55 * 10**9)) == {"samples": 6, "p50_ms": 5.5, "min_ms": 4.0, "max_ms": 9.0}
+    assert speed.figures((0, 1)) == {"samples": 0}
+    rows = [{"minute": 0}, {"minute": 1}, {"minute": 2}]
+    speed.per_minute(rows, t0)
+    assert [r["speed_probe_ms"] for r in rows] == [5.5, 20.0, None]

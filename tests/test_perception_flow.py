@@ -80,6 +80,8 @@ def test_the_dis_patch_stride_comes_from_the_config_and_changes_the_flow():
     assert not np.array_equal(preset.flow(a, b), mock.flow(a, b))  # the setting reaches OpenCV
     with pytest.raises(ValueError, match=r"patch stride 9 outside 1\.\.8"):
         DisFlow("medium", patch_stride=9)
+    with pytest.raises(ValueError, match="dis_patch_stride"):  # in the config: when it is loaded
+        PerceptionConfig(dis_patch_stride=9)
 
 
 def test_flow_refuses_mismatched_frames():
