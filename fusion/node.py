@@ -88,21 +88,39 @@ def load_tracking(config: RigConfig, model_dir: Path,
     return spine, model_from_results(_resolve(config, registration), spine)
 
 
+def files_key(config: RigConfig, model_dir: Path, registration: Path) -> tuple:
+    """What a load reads, as paths with their size and modification time: a load of the same
+    unchanged files keeps the model loaded. A re-armed hold loads again, and a rebuilt model (with the
+    caches its first motions fill) left 1-13 MB more resident each time (fusion grew 16 MB at a
+    soak's one re-arm; in one process, three reloads and holds +25 MB, kept +0)."""
+    key = []
+    for path in (_resolve(config, model_dir) / "frames.json", _resolve(config, registration)):
+        try:
+            stat = path.stat()
+            key.append((str(path), stat.st_size, stat.st_mtime_ns))
+        except OSError:
+            key.append((str(path), None, None))  # missing: load_tracking says so
+    return tuple(key)
+
+
 def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     from spinemotion.fusion.calibration import CalibrationChain
 
     apply_node_nice(config, name)  # the live path's deadline: args.nice in the rig config
     settings = config.fusion
     loaded: tuple[SpineModel, KinematicModel] | None = None
+    loaded_key: tuple | None = None
     if settings.track_direction in settings.registrations:
         if settings.model_dir is None:
             raise ConfigError("fusion: fusion.registrations is set but fusion.model_dir is not")
-        loaded = load_tracking(config, settings.model_dir, settings.registrations[settings.track_direction])
+        registration = settings.registrations[settings.track_direction]
+        loaded = load_tracking(config, settings.model_dir, registration)
+        loaded_key = files_key(config, settings.model_dir, registration)
     chain = CalibrationChain.from_config(config.calibration)
     kalman = KalmanParams(
         process_accel=settings.process_accel, displacement_sigma=settings.displacement_sigma
     )
-    state: dict = {"T_R_F": None, "tracker": None, "bad": 0, "loaded": loaded}
+    state: dict = {"T_R_F": None, "tracker": None, "bad": 0, "loaded": loaded, "loaded_key": loaded_key}
     # motions are handled in this thread, not Zenoh's, in batches of the newest few: each one updates
     # the filter (and fusion/bend), only the newest of a batch is turned into vertebra poses; a slow
     # moment (the observer's table at the first motion) skips old motions instead of queueing them
@@ -187,15 +205,21 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
             if model_dir is None or not req.registration:
                 raise CommandRejected("load", "needs a registration file and a model_dir "
                                       "(or fusion.model_dir)")
-            try:
-                spine, kin = load_tracking(config, model_dir, Path(req.registration))
-            except ConfigError as err:
-                raise CommandRejected("load", str(err)) from err
-            state["loaded"], state["tracker"] = (spine, kin), None
+            key = files_key(config, model_dir, Path(req.registration))
+            kept = state["loaded"] is not None and key == state["loaded_key"]
+            if not kept:
+                try:
+                    state["loaded"] = load_tracking(config, model_dir, Path(req.registration))
+                except ConfigError as err:
+                    raise CommandRejected("load", str(err)) from err
+                state["loaded_key"] = key
+            state["tracker"] = None  # either way the next motion starts a new track
+            kin = state["loaded"][1]
             publish_neutral()
             runtime.status, runtime.message = "running", ""
             return CommandReply(stamp_ns=time.time_ns(), accepted=True, done=True,
-                                reason=f"tracking {kin.direction} with {', '.join(kin.levels)}")
+                                reason=f"tracking {kin.direction} with {', '.join(kin.levels)}"
+                                       + (" (already loaded, files unchanged)" if kept else ""))
 
         bus.subscriber("robot/state", RobotState, on_state)
         bus.subscriber("perception/l1_motion", RegionMotion, lambda m: motions.put((time.time_ns(), m)))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 
@@ -118,3 +119,13 @@ def load_over_the_bus(bus: Bus, tmp_path) -> None:
     good = bus.call("fusion", "load", TrackingModelRequest(registration=str(tmp_path / "reg.json")),
                     CommandReply, 10.0)
     assert good.accepted and "left_lateral" in good.reason
+    assert "already loaded" not in good.reason
+    # a re-armed hold loads the same files again: kept, not rebuilt; a changed file is read again
+    again = bus.call("fusion", "load", TrackingModelRequest(registration=str(tmp_path / "reg.json")),
+                     CommandReply, 10.0)
+    assert again.accepted and "left_lateral" in again.reason and "already loaded" in again.reason
+    stat = (tmp_path / "reg.json").stat()
+    os.utime(tmp_path / "reg.json", ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))
+    changed = bus.call("fusion", "load", TrackingModelRequest(registration=str(tmp_path / "reg.json")),
+                       CommandReply, 10.0)
+    assert changed.accepted and "already loaded" not in changed.reason
