@@ -431,7 +431,34 @@ def add_error_per_minute(rows: list[dict], trials: list[dict]) -> None:
         row["error_median_mm"] = round(float(np.median(errors)), 3) if errors else None
 
 
-class RssSampler:
+class _Periodic:
+    """Calls `_sample()` in a daemon thread now and every `period_s` until `stop()`."""
+
+    def __init__(self, name: str) -> None:
+        self._name = name
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _sample(self) -> None:
+        raise NotImplementedError
+
+    def _every(self, period_s: float) -> None:
+        def loop() -> None:
+            while True:
+                self._sample()
+                if self._stop.wait(period_s):
+                    return
+
+        self._thread = threading.Thread(target=loop, name=self._name, daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+
+class RssSampler(_Periodic):
     """Resident memory and CPU time of every node process from /proc at a fixed period (own thread).
 
     VmRSS and RssAnon both: VmRSS also counts mapped file pages (libraries, models), which reclaim may
@@ -440,30 +467,22 @@ class RssSampler:
     """
 
     def __init__(self) -> None:
+        super().__init__("rss-sampler")
         # node -> (time ns, rss bytes, cpu ns, anonymous rss bytes)
         self.samples: dict[str, list[tuple[int, int, int, int]]] = {}
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._pids: dict[str, int] = {}
 
     def start(self, pids: dict[str, int], period_s: float) -> None:
-        def loop() -> None:
-            while True:
-                now = time.time_ns()
-                for name, pid in pids.items():
-                    rss, cpu, anon = proc_rss_bytes(pid), proc_cpu_ns(pid), proc_rss_bytes(pid, "RssAnon")
-                    rows = self.samples.setdefault(name, [])
-                    if rss is not None and cpu is not None and anon is not None and len(rows) < 100_000:
-                        rows.append((now, rss, cpu, anon))
-                if self._stop.wait(period_s):
-                    return
+        self._pids = dict(pids)
+        self._every(period_s)
 
-        self._thread = threading.Thread(target=loop, name="rss-sampler", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
+    def _sample(self) -> None:
+        now = time.time_ns()
+        for name, pid in self._pids.items():
+            rss, cpu, anon = proc_rss_bytes(pid), proc_cpu_ns(pid), proc_rss_bytes(pid, "RssAnon")
+            rows = self.samples.setdefault(name, [])
+            if rss is not None and cpu is not None and anon is not None and len(rows) < 100_000:
+                rows.append((now, rss, cpu, anon))
 
     def figures(self, window: tuple[int, int] | None, warmup_s: float = 0.0) -> dict[str, dict]:
         """Per node: RSS at the start and end of the window (after `warmup_s` in it: the first frames
@@ -490,7 +509,7 @@ class RssSampler:
         return out
 
 
-class SpeedProbe:
+class SpeedProbe(_Periodic):
     """How fast the machine ran: the CPU time of one fixed piece of numpy work, every `period_s`.
 
     The shared VM's speed swings from one run to the next (the same nodes take 155 or 190 % of a
@@ -499,12 +518,11 @@ class SpeedProbe:
     thread's CPU time, so waiting for a core does not count; the least of three repeats is kept."""
 
     def __init__(self) -> None:
+        super().__init__("speed-probe")
         rng = np.random.default_rng(0)
         self._values = rng.standard_normal(100_000)
         self._image = rng.random((256, 256)).astype(np.float32)
         self.samples: list[tuple[int, float]] = []  # (time ns, ms)
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
 
     def work_ms(self) -> float:
         best = np.inf
@@ -518,19 +536,11 @@ class SpeedProbe:
         return float(best)
 
     def start(self, period_s: float = 5.0) -> None:
-        def loop() -> None:
-            while len(self.samples) < 100_000:
-                self.samples.append((time.time_ns(), self.work_ms()))
-                if self._stop.wait(period_s):
-                    return
+        self._every(period_s)
 
-        self._thread = threading.Thread(target=loop, name="speed-probe", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
+    def _sample(self) -> None:
+        if len(self.samples) < 100_000:
+            self.samples.append((time.time_ns(), self.work_ms()))
 
     def figures(self, window: tuple[int, int] | None) -> dict:
         """The probe's median, least and most over the window (ms; lower is a faster machine)."""
