@@ -164,7 +164,11 @@ class BModeSimulator:
         self.tissue_U = self._grid(self.tissue_lateral)
         tex_rng = np.random.default_rng(seed)
         self.texture = tex_rng.standard_normal((128, 128, 128)).astype(np.float32)
-        self._texture_wrapped = np.pad(self.texture, ((0, 1), (0, 1), (0, 1)), mode="wrap")
+        wrapped = np.pad(self.texture, ((0, 1), (0, 1), (0, 1)), mode="wrap")
+        # each voxel with its +z neighbour, as one complex64: a gather fetches both (_scatterers)
+        self._texture_z_pairs = np.ascontiguousarray(
+            np.stack([wrapped[:, :, :-1], wrapped[:, :, 1:]], axis=-1)
+        ).view(np.complex64)[..., 0]
         # a generic rotation keeps the texture's period out of axis-aligned image planes
         self.R_tex = Rotation.from_rotvec(tex_rng.normal(0, 1, 3)).as_matrix() / p.scatterer_spacing_m
         self._kernels()
@@ -234,7 +238,7 @@ class BModeSimulator:
         noise_scale = self.tgc * np.float32(p.electronic_noise)
         i_part += self.noise_bank[0, r : r + H, c : c + W] * noise_scale
         q_part += self.noise_bank[1, r : r + H, c : c + W] * noise_scale
-        envelope = np.sqrt(i_part * i_part + q_part * q_part)
+        envelope = cv2.magnitude(i_part, q_part)
         if not coupled.all():
             envelope[:, ~coupled] = self._ring_down(int((~coupled).sum()))
         image = self._log_compress(envelope)
@@ -459,23 +463,25 @@ class BModeSimulator:
 
         What `ndimage.map_coordinates(texture, coords, order=1, mode="grid-wrap")` gives (to 1e-6),
         written out because scipy's generic spline loop took 4 ms of the frame's 15 for the 33k
-        tissue points; with the texture padded by one wrapped voxel, each of the 8 corners is one
-        `take` at a fixed offset from the cell's index (~5x faster).
+        tissue points. The texture is padded by one wrapped voxel in x and y and stored as (voxel,
+        its +z neighbour) pairs, so the 8 corners are 4 `take`s at fixed offsets from the cell's
+        index (0.74 ms for 33k points against 1.3 with 8 single `take`s; scipy's ~5x slower still).
         """
         n = self.texture.shape[0]  # a power of two: the wrap is a bit mask
-        stride_y = self._texture_wrapped.shape[2]
-        stride_x = self._texture_wrapped.shape[1] * stride_y
+        pairs = self._texture_z_pairs
+        stride_y = pairs.shape[2]
+        stride_x = pairs.shape[1] * stride_y
         cell = np.floor(coords)
         t = (coords - cell).astype(np.float32)
-        i = cell.astype(np.int64) & (n - 1)
+        i = cell.astype(np.int32) & (n - 1)
         base = i[0] * stride_x + i[1] * stride_y + i[2]
-        flat = self._texture_wrapped.ravel()
+        flat = pairs.ravel()
         tx, ty, tz = t
         lines = []
         for offset in (0, stride_y, stride_x, stride_x + stride_y):  # 4 lines along z, blended in z
-            v = flat.take(base + offset)
-            v += (flat.take(base + offset + 1) - v) * tz
-            lines.append(v)
+            pair = flat.take(base + offset)
+            v = pair.real
+            lines.append(v + (pair.imag - v) * tz)
         v0 = lines[0] + (lines[1] - lines[0]) * ty
         v1 = lines[2] + (lines[3] - lines[2]) * ty
         return v0 + (v1 - v0) * tx
@@ -526,10 +532,17 @@ class BModeSimulator:
         return (bands + noise).astype(np.float32)
 
     def _log_compress(self, envelope: np.ndarray) -> np.ndarray:
+        """8-bit display of the envelope: 20 log10 over `dynamic_range_db`, shifted by `gain_db`.
+
+        One ln and one scale-and-offset, with OpenCV's SIMD ln and magnitude (0.14 against numpy's
+        0.72 ms a frame): on 96 test frames 36 of 6.3 M pixels came out one grey level apart.
+        """
         p = self.probe
-        scale = np.float32(255.0 / p.dynamic_range_db)
-        db = np.float32(20.0) * np.log10(np.maximum(envelope, np.float32(1e-6)))
-        return np.clip((db + np.float32(p.dynamic_range_db + p.gain_db)) * scale, 0, 255).astype(np.uint8)
+        scale = 255.0 / p.dynamic_range_db
+        ln = cv2.log(np.maximum(envelope, np.float32(1e-6)))
+        db_per_ln = 20.0 / math.log(10.0)
+        scaled = ln * np.float32(db_per_ln * scale) + np.float32((p.dynamic_range_db + p.gain_db) * scale)
+        return np.clip(scaled, 0, 255).astype(np.uint8)
 
     def _label(self, depth, level, cos_inc, coupled) -> np.ndarray:
         p = self.probe
