@@ -312,7 +312,7 @@ def e2e_sweep_cloud(
     masks, poses = [], []
     for k in range(int(length / frame_spacing) + 1):  # bounded by the sweep length
         T_P_U = frame_pose_P(start + k * frame_spacing * sweep_dir, sweep_dir, probe.width_m)
-        image, _ = simulator.render(T_P_U, poses_P)
+        image = simulator.render_image(T_P_U, poses_P)
         T_R_F = jitter_pose(rig.T_R_P @ T_P_U @ inv(T_F_U_NOMINAL), sigma, rng)
         T_R_F[:3, 3] += lag * (rig.T_R_P[:3, :3] @ sweep_dir)
         T_C_U = rig.T_C_U_believed(T_R_F)
@@ -372,7 +372,7 @@ class LiveFrames:
         self.tracker = DisplacementTracker(estimator, self.probe.spacing_m)
 
     def __call__(self, poses_P: dict[str, np.ndarray], stamp_ns: int) -> np.ndarray | None:
-        image, _ = self.simulator.render(self.T_P_U, poses_P)
+        image = self.simulator.render_image(self.T_P_U, poses_P)
         mask = self.segmenter.segment(image, self.probe.spacing_m).mask
         step = self.tracker.update(image, mask, stamp_ns)
         return None if step is None or not step.valid else step.total_m

@@ -74,7 +74,7 @@ class BModeFrame:
     """One simulated frame with the ground truth behind it (per column: first bone hit)."""
 
     image: np.ndarray  # uint8 (rows, columns)
-    label: np.ndarray  # uint8: 0, or the 1-based index from the top of the vertebra
+    label: np.ndarray | None  # uint8: 0, or the 1-based index from the top of the vertebra (None: not asked)
     bone_depth_m: np.ndarray  # (columns,) depth of the first bone surface, NaN where none
     bone_level: np.ndarray  # (columns,) uint8 index of that vertebra, 0 where none
     incidence_cos: np.ndarray  # (columns,) cos of the angle between beam and surface normal
@@ -217,7 +217,13 @@ class BModeSimulator:
         """The same for a probe pose in the robot base frame."""
         return self.render(inv(self.phantom.T_R_P) @ T_R_U, poses)
 
-    def render_frame(self, T_P_U: np.ndarray, poses: dict[str, np.ndarray]) -> BModeFrame:
+    def render_image(self, T_P_U: np.ndarray, poses: dict[str, np.ndarray]) -> np.ndarray:
+        """The B-mode image alone, for what only shows it (the emulated machine at its frame rate)."""
+        return self.render_frame(T_P_U, poses, with_label=False).image
+
+    def render_frame(
+        self, T_P_U: np.ndarray, poses: dict[str, np.ndarray], with_label: bool = True
+    ) -> BModeFrame:
         if not is_rigid(T_P_U, tol=1e-5):
             raise ValueError(
                 "T_P_U is not a rigid 4x4 transform (probe image frame U in the phantom frame P)"
@@ -242,7 +248,7 @@ class BModeSimulator:
         if not coupled.all():
             envelope[:, ~coupled] = self._ring_down(int((~coupled).sum()))
         image = self._log_compress(envelope)
-        label = self._label(hit_depth, hit_level, cos_inc, coupled)
+        label = self._label(hit_depth, hit_level, cos_inc, coupled) if with_label else None
         return BModeFrame(
             image=image,
             label=label,

@@ -100,5 +100,4 @@ class BModeSource:
         poses = (self.phantom.pose_at(phantom.direction, phantom.fraction)
                  if phantom is not None and phantom.direction != "neutral" else self.phantom.neutral())
         T_P_U = inv(self.phantom.T_R_P) @ probe.T_R_F @ self.truth.T_F_U
-        image, _label = self.simulator.render(T_P_U, poses)
-        return image
+        return self.simulator.render_image(T_P_U, poses)
