@@ -397,16 +397,19 @@ def live_figures(meter: LiveMeter, window: tuple[int, int] | None) -> dict:
 
 
 def per_minute(poses: np.ndarray, frames: np.ndarray) -> list[dict]:
-    """Latency p99 and rates per minute of the run (by frame stamp)."""
+    """Latency p99 and rates per minute of the run (by frame stamp).
+
+    The last minute is partial: both rates count up to the last pose only (frames grabbed after it
+    once gave a last minute of 541 frames/s)."""
     if len(poses) == 0:
         return []
     t0 = poses[0, 0]
     rows = []
     for k in range(int((poses[-1, 0] - t0) // 60e9) + 1):
-        lo, hi = t0 + int(k * 60e9), t0 + int((k + 1) * 60e9)
+        lo, hi = t0 + int(k * 60e9), min(t0 + int((k + 1) * 60e9), poses[-1, 0] + 1)
         p = poses[(poses[:, 0] >= lo) & (poses[:, 0] < hi)]
         f = frames[(frames[:, 0] >= lo) & (frames[:, 0] < hi)] if len(frames) else frames
-        span = min(60.0, (min(hi, poses[-1, 0]) - lo) * 1e-9) or 1.0
+        span = min(60.0, (hi - lo) * 1e-9) or 1.0
         lat = (p[:, 1] - p[:, 0]) * 1e-6
         rows.append({"minute": k, "poses": len(p), "tracking_hz": round(len(p) / span, 2),
                      "us_frame_hz": round(len(f) / span, 2),

@@ -69,6 +69,21 @@ def test_error_per_minute_follows_the_sampled_poses() -> None:
     assert [r["error_median_mm"] for r in rows] == [0.6, 2.3, None]
 
 
+def test_the_last_partial_minute_counts_frames_only_up_to_the_last_pose() -> None:
+    """70 s of poses at 10 Hz and frames at 30 Hz, frames going on 5 s after the last pose."""
+    import numpy as np
+
+    t0 = 1_000_000 * 10**9
+    pose_stamps = t0 + np.arange(0, 70 * 10**9, 10**8, dtype=np.int64)
+    frame_stamps = t0 + np.arange(0, 75 * 10**9, 10**9 // 30, dtype=np.int64)
+    poses = np.stack([pose_stamps, pose_stamps + 30 * MS, pose_stamps + 31 * MS], axis=1)
+    rows = per_minute(poses, np.stack([frame_stamps, frame_stamps + MS], axis=1))
+    assert [r["minute"] for r in rows] == [0, 1]
+    for row in rows:
+        assert row["tracking_hz"] == pytest.approx(10, rel=0.02)
+        assert row["us_frame_hz"] == pytest.approx(30, rel=0.02)
+
+
 CHILD = """
 import sys, time
 sys.stdin.readline()                      # go: the sampler has its first sample
