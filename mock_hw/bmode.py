@@ -540,8 +540,9 @@ class BModeSimulator:
     def _log_compress(self, envelope: np.ndarray) -> np.ndarray:
         """8-bit display of the envelope: 20 log10 over `dynamic_range_db`, shifted by `gain_db`.
 
-        One ln and one scale-and-offset, with OpenCV's SIMD ln and magnitude (0.14 against numpy's
-        0.72 ms a frame): on 96 test frames 36 of 6.3 M pixels came out one grey level apart.
+        One ln and one scale-and-offset, with OpenCV's SIMD ln (with render_frame's cv2.magnitude for
+        the envelope, 0.14 against numpy's 0.72 ms a frame): on 96 test frames 36 of 6.3 M pixels came
+        out one grey level apart.
         """
         p = self.probe
         scale = 255.0 / p.dynamic_range_db
