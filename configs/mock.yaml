@@ -81,6 +81,10 @@ perception:
   # frame's time, takes ~3/4 of its time on CI's 2 shared cores; six swings of a hold (eval hold)
   # tracks as well, 2 s bends (eval flow) 8 % worse (perception/README.md). A real rig: leave it out.
   dis_patch_stride: 4
+  # the U-Net on every 6th tracked frame instead of every 3rd (the flow moves its mask in between):
+  # perception took 28-31 % of a core against 35-36 % in interleaved bench pipeline runs, with the
+  # same tracking accuracy (docs/live_tracking.md). A real rig: leave it out (3).
+  track_segment_every: 6
 
 safety:
   max_contact_force: 15.0
