@@ -45,6 +45,9 @@ MAX_QUEUE_BYTES = 16 * 1024 * 1024
 FOXGLOVE_TOPIC = "/foxglove"
 # A backlog this big that has drained is handed back to the OS (`release_freed_heap`)
 TRIM_AFTER_BYTES = 2 * 1024 * 1024
+# The writer sleeps this long whenever it has emptied the queue, then writes what came meanwhile:
+# woken for every sample (~800/s on the mock rig) its thread cost more in wake-ups than in writing.
+WRITER_IDLE_S = 0.02
 
 
 class RecordingError(SpinemotionError):
@@ -272,9 +275,11 @@ class Recorder:
                     self._write_view(sample)
             except (OSError, ValueError) as err:
                 self._failed(err)
-            if self._backlog_bytes >= TRIM_AFTER_BYTES and self._queue.empty():
-                self._backlog_bytes = 0
-                self.heap_trims += release_freed_heap()
+            if self._queue.empty():
+                if self._backlog_bytes >= TRIM_AFTER_BYTES:
+                    self._backlog_bytes = 0
+                    self.heap_trims += release_freed_heap()
+                time.sleep(WRITER_IDLE_S)
 
     def _failed(self, err: Exception) -> None:
         """The first failed write ends the recording: a chunk torn by a full disk cannot be continued

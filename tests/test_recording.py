@@ -139,3 +139,26 @@ def test_a_starved_writer_queues_no_more_than_its_byte_bound(rig_config, tmp_pat
 def message_count_of(path) -> int:
     with open(path, "rb") as stream:
         return make_reader(stream).get_summary().statistics.message_count
+
+
+def test_the_writer_wakes_for_batches_not_for_every_sample(rig_config, tmp_path):
+    """A sample every 4 ms: the writer, asleep for WRITER_IDLE_S (20 ms) once the queue is empty,
+    writes them in bursts of ~5. Woken for each sample (as before) it wrote ~100 bursts of one."""
+    from spinemotion import recording
+
+    with Bus.from_config(rig_config, "recorder") as rec_bus, Bus.from_config(rig_config, "src") as src:
+        recorder = Recorder(rec_bus, tmp_path / "batched.mcap")
+        written: list[int] = []
+        write = recorder.sink.write
+        recorder.sink.write = lambda sample, publish_ns=None: (written.append(time.monotonic_ns()),
+                                                              write(sample, publish_ns))
+        pub = src.publisher("wrench", Wrench, node="ft")
+        time.sleep(0.4)
+        for i in range(100):
+            pub.put(Wrench(stamp_ns=time.time_ns(), device_counter=i, valid=True))
+            time.sleep(0.004)
+        time.sleep(0.1)
+        recorder.close()
+    assert recorder.messages == 100 and recorder.dropped == 0
+    bursts = 1 + int(np.sum(np.diff(written) > 2_000_000))  # a new burst after a 2 ms pause
+    assert bursts <= 100 * 0.004 / recording.WRITER_IDLE_S * 2, bursts
