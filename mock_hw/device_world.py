@@ -136,30 +136,23 @@ def probe_truth_of(msg) -> ProbeTruth:
 class BusWorld:
     """The world as the robot and phantom emulators publish it on `sim/probe` and `sim/phantom`.
 
-    A probe message is decoded when it is first read, not when it arrives: `sim/probe` comes at
-    250 Hz and the US and tracker emulators read it at their frame rates (30, 50 Hz), so decoding
-    every one (a scipy rotation each) was wasted work. Until the next message arrives, every read
-    returns the same ProbeTruth object (the F/T emulator keys its cache on that).
+    Only the newest of each is kept, and decoded when it is first read (`Bus.latest_subscriber`):
+    `sim/probe` comes at 200 Hz and the US and tracker emulators read it at their frame rates
+    (30, 50 Hz), so decoding every one (a scipy rotation each) was wasted work, and so was a Python
+    callback for each. Until the next message arrives, every read returns the same ProbeTruth object
+    (the F/T emulator keys its cache on that).
     """
 
     def __init__(self, bus: Bus) -> None:
         from spinemotion.msgs import SimPhantomState, SimProbeState
 
-        self._probe_msg = None
         self._probe: tuple[object, ProbeTruth] | None = None   # (message, its decoding)
-        self._phantom: PhantomTruth | None = None
-        bus.subscriber("sim/probe", SimProbeState, self._on_probe, maxlen=1)
-        bus.subscriber("sim/phantom", SimPhantomState, self._on_phantom, maxlen=1)
-
-    def _on_probe(self, msg) -> None:
-        self._probe_msg = msg
-
-    def _on_phantom(self, msg) -> None:
-        self._phantom = PhantomTruth(int(msg.stamp_ns), msg.anatomy, int(msg.seed), msg.direction,
-                                     float(msg.fraction), float(msg.time_s))
+        self._phantom: tuple[object, PhantomTruth] | None = None
+        self._probe_sub = bus.latest_subscriber("sim/probe", SimProbeState)
+        self._phantom_sub = bus.latest_subscriber("sim/phantom", SimPhantomState)
 
     def probe_state(self) -> ProbeTruth | None:
-        msg, decoded = self._probe_msg, self._probe
+        msg, decoded = self._probe_sub.latest(), self._probe
         if msg is None:
             return None
         if decoded is None or decoded[0] is not msg:
@@ -168,7 +161,14 @@ class BusWorld:
         return decoded[1]
 
     def phantom_state(self) -> PhantomTruth | None:
-        return self._phantom
+        msg, decoded = self._phantom_sub.latest(), self._phantom
+        if msg is None:
+            return None
+        if decoded is None or decoded[0] is not msg:
+            decoded = (msg, PhantomTruth(int(msg.stamp_ns), msg.anatomy, int(msg.seed), msg.direction,
+                                         float(msg.fraction), float(msg.time_s)))
+            self._phantom = decoded
+        return decoded[1]
 
 
 def truth_for(config: RigConfig) -> RigTruth:

@@ -37,14 +37,25 @@ class _EncodeOnlyBus:
             msg.SerializeToString()
 
     class _Subscriber:
-        def latest(self) -> None:
-            return None
+        """Holds what the bench hands it as the newest message."""
+
+        def __init__(self) -> None:
+            self.message = None
+
+        def latest(self):
+            return self.message
+
+    def __init__(self) -> None:
+        self.latest: dict[str, _EncodeOnlyBus._Subscriber] = {}
 
     def publisher(self, *args, **kwargs) -> _Publisher:
         return self._Publisher()
 
     def subscriber(self, *args, **kwargs) -> _Subscriber:
         return self._Subscriber()
+
+    def latest_subscriber(self, path: str, msg_type) -> _Subscriber:
+        return self.latest.setdefault(path, self._Subscriber())
 
 
 def kuka_cycle(cycles: int) -> dict:
@@ -86,7 +97,8 @@ def ft_sample(samples: int, config: str) -> dict:
     from spinemotion.msgs import SimProbeState
 
     truth = RigTruth()
-    world = BusWorld(_EncodeOnlyBus())
+    bus = _EncodeOnlyBus()
+    world = BusWorld(bus)
     messages = []
     for k in range(64):
         probe = resting_probe(truth, 5.0 + np.sin(k / 8))
@@ -105,7 +117,7 @@ def ft_sample(samples: int, config: str) -> dict:
 
     def step(i: int) -> bytes:
         if i % per_probe == 0:
-            world._on_probe(messages[(i // per_probe) % len(messages)])  # as the subscriber callback does
+            bus.latest["sim/probe"].message = messages[(i // per_probe) % len(messages)]  # a new one arrived
         stamp = time.time()
         return b"".join(format_frame(f, stamp) for f in model.tick(1.0 / rate_hz))
 

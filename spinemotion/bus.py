@@ -176,25 +176,10 @@ class Subscriber(Generic[M]):
         self._sub = bus.session.declare_subscriber(key_expr, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        msg = _decode(self._bus, sample, self.msg_type)
+        if msg is None:
+            return
         counters = self._bus.counters
-        key = str(sample.key_expr)
-        schema = schema_of(sample.encoding)
-        if schema is not None and schema != self._schema:
-            counters.schema_mismatches += 1
-            self._bus.rate_log.warning(
-                f"schema:{key}", "%s: dropped a %s payload, expected %s", key, schema, self._schema
-            )
-            return
-        msg = self.msg_type()
-        try:
-            msg.ParseFromString(sample.payload.to_bytes())
-        except DecodeError as err:
-            counters.decode_errors += 1
-            self._bus.rate_log.warning(
-                f"decode:{key}", "%s: dropped a payload that is not a valid %s: %s", key, self._schema, err
-            )
-            return
-        counters.received += 1
         self.received += 1
         self._latest = msg
         if self._callback is not None:
@@ -202,7 +187,7 @@ class Subscriber(Generic[M]):
                 self._callback(msg)
             except Exception:
                 counters.callback_errors += 1
-                log.exception("%s: subscriber callback failed", key)
+                log.exception("%s: subscriber callback failed", sample.key_expr)
             return
         with self._ready:
             if len(self._queue) == self._queue.maxlen:
@@ -219,6 +204,61 @@ class Subscriber(Generic[M]):
 
     def latest(self) -> M | None:
         return self._latest
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+
+
+def _decode(bus: Bus, sample: zenoh.Sample, msg_type: type[M]) -> M | None:
+    """The sample's message, or None when its schema or bytes are not `msg_type`'s (counted, and
+    logged at most every few seconds per key)."""
+    counters = bus.counters
+    key = str(sample.key_expr)
+    expected = msg_type.DESCRIPTOR.full_name
+    schema = schema_of(sample.encoding)
+    if schema is not None and schema != expected:
+        counters.schema_mismatches += 1
+        bus.rate_log.warning(f"schema:{key}", "%s: dropped a %s payload, expected %s", key, schema, expected)
+        return None
+    msg = msg_type()
+    try:
+        msg.ParseFromString(sample.payload.to_bytes())
+    except DecodeError as err:
+        counters.decode_errors += 1
+        bus.rate_log.warning(
+            f"decode:{key}", "%s: dropped a payload that is not a valid %s: %s", key, expected, err
+        )
+        return None
+    counters.received += 1
+    return msg
+
+
+class LatestSubscriber(Generic[M]):
+    """Only the newest message of a key expression, decoded when it is read.
+
+    For readers that want the present state at their own rate: the emulators read `sim/probe`
+    (200 Hz) at their frame rates. Zenoh keeps the newest sample in its own ring (RingChannel(1)),
+    so no Python runs per sample: a Python callback for each sample of a 200 Hz stream took ~1.7 %
+    of a core per subscribing process. `received` counts the samples read, not those replaced
+    unread. Until a newer sample arrives, `latest()` returns the same message object.
+    """
+
+    def __init__(self, bus: Bus, key_expr: str, msg_type: type[M]) -> None:
+        self.key_expr = key_expr
+        self.msg_type = msg_type
+        self.received = 0
+        self._bus = bus
+        self._latest: M | None = None
+        self._lock = threading.Lock()
+        self._sub = bus.session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(1))
+
+    def latest(self) -> M | None:
+        with self._lock:
+            sample = self._sub.try_recv()
+            if sample is not None and (msg := _decode(self._bus, sample, self.msg_type)) is not None:
+                self.received += 1
+                self._latest = msg
+            return self._latest
 
     def undeclare(self) -> None:
         self._sub.undeclare()
@@ -278,6 +318,13 @@ class Bus:
         """Subscriber on `<node>/<stream>` of this rig (a full key expression is taken as it is)."""
         key_expr = path if path.startswith("spinemotion/") else self.keys.stream_key(path)
         sub = Subscriber(self, key_expr, msg_type, callback, maxlen)
+        self._declared.append(sub)
+        return sub
+
+    def latest_subscriber(self, path: str, msg_type: type[M]) -> LatestSubscriber[M]:
+        """The newest message on `<node>/<stream>`, decoded when read (`LatestSubscriber`)."""
+        key_expr = path if path.startswith("spinemotion/") else self.keys.stream_key(path)
+        sub = LatestSubscriber(self, key_expr, msg_type)
         self._declared.append(sub)
         return sub
 

@@ -71,6 +71,28 @@ def test_bad_payloads_are_counted_and_dropped_never_fatal(pair):
     assert b.counters.schema_mismatches == 1
 
 
+def test_a_latest_subscriber_gives_the_newest_message_and_counts_bad_ones(pair):
+    """`latest_subscriber` (the emulators' `sim/probe`): the newest message, decoded when read, the
+    same object until a newer one comes; a bad newest payload is counted and the last good one kept."""
+    a, b = pair
+    latest = b.latest_subscriber("robot/state", RobotState)
+    pub = a.publisher("state", RobotState, node="robot")
+    time.sleep(0.3)
+    assert latest.latest() is None
+    for i in range(50):
+        pub.put(RobotState(stamp_ns=i, sequence=i))
+    assert wait_until(lambda: (m := latest.latest()) is not None and m.sequence == 49)
+    newest = latest.latest()
+    assert latest.latest() is newest and latest.received < 50  # the ring kept the newest only
+    key = a.keys.key("robot", "state")
+    a.put_raw(key, b"\xff\xff\xff\xff not protobuf", "spinemotion.msgs.RobotState")
+    assert wait_until(lambda: latest.latest() is newest and b.counters.decode_errors == 1)
+    a.put_raw(key, NodeHealth(node="x").SerializeToString(), "spinemotion.msgs.NodeHealth")
+    assert wait_until(lambda: latest.latest() is newest and b.counters.schema_mismatches == 1)
+    pub.put(RobotState(stamp_ns=50, sequence=50))
+    assert wait_until(lambda: latest.latest().sequence == 50)
+
+
 def test_a_failing_callback_is_counted_and_the_subscriber_lives_on(pair):
     a, b = pair
     seen = []

@@ -35,7 +35,7 @@ class BusWorld:
 
         self._msg = SimProbeState()
         self._pub = bus.publisher("probe", SimProbeState, node="sim")
-        self._sub = bus.subscriber("sim/phantom", SimPhantomState, maxlen=1)
+        self._sub = bus.latest_subscriber("sim/phantom", SimPhantomState)
 
     def publish_probe(self, truth: ProbeTruth) -> None:
         m = self._msg
