@@ -26,7 +26,7 @@ from google.protobuf.message import DecodeError, Message
 
 from spinemotion.config import RigConfig, ZenohSettings
 from spinemotion.errors import BusError, CommandRejected, DeviceTimeoutError
-from spinemotion.keys import KeyLayout
+from spinemotion.keys import ROOT, KeyLayout
 
 log = logging.getLogger(__name__)
 CALL_RETRY_S = 0.05  # between the tries of a command query that nothing served yet
@@ -316,17 +316,19 @@ class Bus:
         maxlen: int = 1000,
     ) -> Subscriber[M]:
         """Subscriber on `<node>/<stream>` of this rig (a full key expression is taken as it is)."""
-        key_expr = path if path.startswith("spinemotion/") else self.keys.stream_key(path)
-        sub = Subscriber(self, key_expr, msg_type, callback, maxlen)
+        sub = Subscriber(self, self._key_expr(path), msg_type, callback, maxlen)
         self._declared.append(sub)
         return sub
 
     def latest_subscriber(self, path: str, msg_type: type[M]) -> LatestSubscriber[M]:
         """The newest message on `<node>/<stream>`, decoded when read (`LatestSubscriber`)."""
-        key_expr = path if path.startswith("spinemotion/") else self.keys.stream_key(path)
-        sub = LatestSubscriber(self, key_expr, msg_type)
+        sub = LatestSubscriber(self, self._key_expr(path), msg_type)
         self._declared.append(sub)
         return sub
+
+    def _key_expr(self, path: str) -> str:
+        """`<node>/<stream>` of this rig as a key expression; a full key expression as it is."""
+        return path if path.startswith(f"{ROOT}/") else self.keys.stream_key(path)
 
     def subscribe_raw(self, key_expr: str, callback: Callable[[RawSample], None]) -> object:
         """Undecoded samples with their schema names (for recorders, monitors and bridges)."""
