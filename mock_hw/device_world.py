@@ -12,14 +12,18 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar
 
 import numpy as np
 
 from spinemotion.geometry import from_quat, inv, make_T
 
+T = TypeVar("T")
+
 if TYPE_CHECKING:
-    from spinemotion.bus import Bus
+    from collections.abc import Callable
+
+    from spinemotion.bus import Bus, LatestSubscriber
     from spinemotion.config import RigConfig
 
 
@@ -146,29 +150,37 @@ class BusWorld:
     def __init__(self, bus: Bus) -> None:
         from spinemotion.msgs import SimPhantomState, SimProbeState
 
-        self._probe: tuple[object, ProbeTruth] | None = None   # (message, its decoding)
-        self._phantom: tuple[object, PhantomTruth] | None = None
-        self._probe_sub = bus.latest_subscriber("sim/probe", SimProbeState)
-        self._phantom_sub = bus.latest_subscriber("sim/phantom", SimPhantomState)
+        self._probe = _NewestConverted(bus.latest_subscriber("sim/probe", SimProbeState), probe_truth_of)
+        self._phantom = _NewestConverted(bus.latest_subscriber("sim/phantom", SimPhantomState),
+                                         phantom_truth_of)
 
     def probe_state(self) -> ProbeTruth | None:
-        msg, decoded = self._probe_sub.latest(), self._probe
-        if msg is None:
-            return None
-        if decoded is None or decoded[0] is not msg:
-            decoded = (msg, probe_truth_of(msg))
-            self._probe = decoded
-        return decoded[1]
+        return self._probe.value()
 
     def phantom_state(self) -> PhantomTruth | None:
-        msg, decoded = self._phantom_sub.latest(), self._phantom
-        if msg is None:
-            return None
-        if decoded is None or decoded[0] is not msg:
-            decoded = (msg, PhantomTruth(int(msg.stamp_ns), msg.anatomy, int(msg.seed), msg.direction,
-                                         float(msg.fraction), float(msg.time_s)))
-            self._phantom = decoded
-        return decoded[1]
+        return self._phantom.value()
+
+
+class _NewestConverted(Generic[T]):
+    """A latest-only subscription's message, converted once per message: the same object until a
+    newer message arrives."""
+
+    def __init__(self, sub: LatestSubscriber, convert: Callable[[Any], T]) -> None:
+        self._sub, self._convert = sub, convert
+        self._msg: object | None = None
+        self._value: T | None = None
+
+    def value(self) -> T | None:
+        msg = self._sub.latest()
+        if msg is not None and msg is not self._msg:
+            self._msg, self._value = msg, self._convert(msg)
+        return self._value
+
+
+def phantom_truth_of(msg) -> PhantomTruth:
+    """A `sim/phantom` message as the emulators' PhantomTruth."""
+    return PhantomTruth(int(msg.stamp_ns), msg.anatomy, int(msg.seed), msg.direction, float(msg.fraction),
+                        float(msg.time_s))
 
 
 def truth_for(config: RigConfig) -> RigTruth:
