@@ -158,7 +158,7 @@ def register(groups) -> None:
             "max_growth_mb": max(growth.values()) if growth else None,
             "max_anon_growth_mb": max((r["anon_growth_mb"] for r in live["rss"].values()), default=None),
             "fri_late_fraction": live["fri_late_fraction"], "fri_lost_fraction": live["fri_lost_fraction"],
-            "fri": live["counters"]["robot"], "drops": drops, "frames": frames,
+            "fri": live["counters"]["robot"], "ft": live["counters"]["ft"], "drops": drops, "frames": frames,
             "recorder": {**live["counters"]["recorder"], "max_queued_kb": live["recorder_max_queued_kb"],
                          "heap_trims": live["recorder_heap_trims"]},
             "tracking_hz": live["tracking_hz"], "us_frame_hz": live["us_frame_hz"],

@@ -43,6 +43,8 @@ NODE_HEALTH_KEYS = {  # node -> health counters the figures read
                    "track_reanchors"),
     "fusion": ("motions", "skipped_motions", "bad_messages"),
     "robot": ("replies", "late_replies", "lost_packets", "timeouts", "cycles"),
+    # the F/T sensor's reads: on a starved PC its node can miss the 250 Hz stream for 100 ms and more
+    "ft": ("ft_samples", "ft_missing", "ft_timeouts", "ft_reconnects"),
     "recorder": ("recorded", "dropped"),
 }
 

@@ -37,6 +37,9 @@ def test_figures_from_stamps_counters_and_gaps() -> None:
     for k, (late, replies) in enumerate([(0, 0), (1, 2000)]):
         meter.health.setdefault("robot", []).append((t0 + k * 9 * 10**9, 0, {
             "replies": replies, "late_replies": late, "lost_packets": 0, "timeouts": 0, "cycles": replies}))
+    for k, (timeouts, samples) in enumerate([(2, 100), (5, 2500)]):
+        meter.health.setdefault("ft", []).append((t0 + k * 9 * 10**9, 0, {
+            "ft_samples": samples, "ft_missing": 0, "ft_timeouts": timeouts, "ft_reconnects": 0}))
     out = live_figures(meter, (t0, t0 + 299 * 33 * MS))
     assert out["frame_to_pose_latency_p50_ms"] == pytest.approx(40.0)
     assert out["stages_ms"]["grabber_to_bus"]["p95_ms"] == pytest.approx(2.0)
@@ -52,6 +55,8 @@ def test_figures_from_stamps_counters_and_gaps() -> None:
     assert out["frames_not_tracked_fraction"] == pytest.approx(2 / 3, rel=0.01)
     assert out["fri_late_fraction"] == pytest.approx(1 / 2000)
     assert out["counters"]["us"]["us_dropped"] is None  # no us health heard: unknown, not zero
+    assert out["counters"]["ft"] == {"ft_samples": 2400, "ft_missing": 0, "ft_timeouts": 3,
+                                     "ft_reconnects": 0}
     assert out["per_minute"][0]["poses"] == 100
 
 
