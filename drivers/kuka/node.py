@@ -99,7 +99,9 @@ class RobotNode:
         ).open()
         client.add_estimator(self.estimator)
         client.add_observer(self._publish_state, every=rc.state_decimation)
-        self.client, self.fault = client, None
+        # a fresh session starts from IDLE: the old loop's last COMMANDING_ACTIVE, compared with the new
+        # loop's first MONITORING_WAIT, was reported as a second trip at every reset after an FRI loss
+        self.client, self.fault, self._last_session = client, None, 0
         self.thread = threading.Thread(target=self._loop, args=(client, stop), name="fri-loop", daemon=True)
         self.thread.start()
         client.wait_ready()
