@@ -235,11 +235,24 @@ class RobotLink:
             self.trips.append(msg)
 
     def commanding(self) -> bool:
-        """COMMANDING_ACTIVE on a fresh robot/state. A robot node whose FRI loop has ended (the link
-        lost) publishes no more states, and its last one still says commanding: a soak's unattended
-        operator took that for a live robot and re-armed live tracking 31 times without a reset."""
-        return (self.state is not None and self.state.session_state == COMMANDING_ACTIVE
-                and self.state_age_s() <= ROBOT_STATE_STALE_S)
+        return not self.why_not_commanding()
+
+    def why_not_commanding(self) -> str:
+        """"" when COMMANDING_ACTIVE on a fresh robot/state, else why not. A robot node whose FRI loop
+        has ended (the link lost) publishes no more states, and its last one still says commanding: a
+        soak's unattended operator took that for a live robot and re-armed live tracking 31 times
+        without a reset. Nor does a state older than the robot's latest trip count (both stamped by the
+        robot node's clock): in the second after an FRI loss the last state is still fresh by age."""
+        from spinemotion.drivers.kuka.protocol import SessionState
+
+        state, trip = self.state, (self.trips[-1] if self.trips else None)
+        if state is None or self.state_age_s() > ROBOT_STATE_STALE_S:
+            return "no fresh robot/state"
+        if trip is not None and trip.stamp_ns > state.stamp_ns:
+            return f"held after a trip: {trip.trip_reason}"
+        if state.session_state != COMMANDING_ACTIVE:
+            return f"FRI session {SessionState(state.session_state).name}"
+        return ""
 
     def call(self, verb: str, request: object, timeout_s: float = 10.0) -> CommandReply:
         try:

@@ -211,11 +211,7 @@ def _run_robot_motion(ctx: ScanContext, request, expected_s: float, what: str) -
         ctx.report.update(progress=min((time.monotonic() - started) / expected_s, 0.99),
                           message=f"robot: {controller}")
         if ctx.control.abort_reason is not None or ctx.control.paused:
-            ctx.robot.retract(f"{what}: {'aborted' if ctx.control.abort_reason else 'paused'}")
-            worker.join(30.0)
-            ctx.control.wait_while_paused(lambda: ctx.report.update(
-                force=True, status="paused", message=f"{what} retracted; it restarts on resume"))
-            ctx.report.update(force=True, status="running", message="")
+            _pause_motion(ctx, what, worker)
             return None
     outcome = result[0] if result else ScanError(f"{what}: no reply from the robot")
     if isinstance(outcome, ScanError):
@@ -223,6 +219,38 @@ def _run_robot_motion(ctx: ScanContext, request, expected_s: float, what: str) -
     if not outcome.accepted:
         raise ScanError(f"{what} rejected by the robot: {outcome.reason}")
     return outcome
+
+
+def _pause_motion(ctx: ScanContext, what: str, worker: threading.Thread) -> None:
+    """Retracts, waits for the resume (or raises Aborted) and leaves the robot ready to redo `what`.
+
+    An FRI drop or a trip around the pause holds the robot until an operator's robot/cmd/reset: the
+    redo was then rejected and ended the whole scan, when the operator (here, since they paused) can
+    reset and resume. So the scan pauses again, saying why, until the robot commands; then it lifts
+    the probe off (the pause's retract did not, or the robot's own lift after the reset is running)."""
+    reply = ctx.robot.retract(f"{what}: {'aborted' if ctx.control.abort_reason else 'paused'}")
+    worker.join(30.0)
+    # done says the motion ended (the sweep's ticket says failed: it was cut short); commanding, that
+    # the robot lifted off rather than stopped where it was
+    lifted = reply is not None and reply.accepted and reply.done and ctx.robot.commanding()
+    message = (f"{what} retracted; it restarts on resume" if lifted else
+               f"{what} paused, not retracted ({reply.reason if reply is not None else 'no reply'}); "
+               "it restarts on resume")
+    ctx.control.wait_while_paused(lambda: ctx.report.update(force=True, status="paused", message=message))
+    while why := ctx.robot.why_not_commanding():
+        lifted = False
+        message = (f"{what}: the robot is not commanding ({why}); "
+                   "reset it (spinemotion robot-cmd reset), then resume")
+        ctx.warn(message)
+        ctx.control.pause()
+        ctx.control.wait_while_paused(
+            lambda m=message: ctx.report.update(force=True, status="paused", message=m))
+    if not lifted:
+        reply = ctx.robot.retract(f"{what}: lift off before doing it again")
+        if reply is None or not (reply.accepted and reply.done):
+            raise ScanError(f"{what}: the retract before doing it again failed "
+                            f"({reply.reason if reply is not None else 'no reply'})")
+    ctx.report.update(force=True, status="running", message="")
 
 
 class Compound:

@@ -96,9 +96,9 @@ def rig(rig_config: RigConfig, lab: dict[str, Path], tmp_path: Path) -> Iterator
                        "emulator": emulator}
 
 
-def scan_in_thread(config: RigConfig) -> tuple[threading.Thread, list[dict]]:
+def scan_in_thread(config: RigConfig, steps: list | None = None) -> tuple[threading.Thread, list[dict]]:
     out: list[dict] = []
-    thread = threading.Thread(target=lambda: out.append(run_scan(config)), daemon=True)
+    thread = threading.Thread(target=lambda: out.append(run_scan(config, steps=steps)), daemon=True)
     thread.start()
     return thread, out
 
@@ -112,6 +112,38 @@ def wait_state(states: list[ScanState], predicate, timeout_s: float, start: int 
         time.sleep(0.05)
     seen = [(s.step, s.status, s.message) for s in states]
     raise AssertionError(f"no scan/state as expected; seen: {list(dict.fromkeys(seen))}")
+
+
+def resume_until(rig: dict, predicate, timeout_s: float) -> int:
+    """scan/cmd/resume, then waits for `predicate`; when the scan pauses again asking for a reset (the
+    FRI session dropped on its own while paused: a starved 2-core CI machine, stop 23), gives the
+    robot/cmd/reset and the resume an operator gives. Returns how many resets that took."""
+    bus, states = rig["bus"], rig["states"]
+    for resets in range(3):
+        n = len(states)
+        bus.call("scan", "resume", SimpleRequest(), CommandReply, 5.0)
+        seen = wait_state(states, lambda s: predicate(s) or asks_for_a_reset(s), timeout_s, start=n)
+        if predicate(seen):
+            return resets
+        print(f"the scan asked for a reset: {seen.message}")
+        reset_robot(rig)
+    raise AssertionError("the scan asked for a reset three times")
+
+
+def asks_for_a_reset(state: ScanState) -> bool:
+    return state.status == "paused" and "robot-cmd reset" in state.message
+
+
+def seeking_again(state: ScanState) -> bool:
+    return state.step == "sweep_left_lateral" and "sweep/seek" in state.message
+
+
+def reset_robot(rig: dict) -> None:
+    """robot/cmd/reset, and the robot commanding again (a fresh state: a loop that ended leaves its last)."""
+    reply = rig["bus"].call("robot", "reset", SimpleRequest(reason="operator test"), CommandReply, 20.0)
+    assert reply.accepted, reply.reason
+    rig["robot"].clear()
+    assert wait_for(lambda: rig["robot"] and rig["robot"][0].session_state == 4, 20.0), "not commanding"
 
 
 def probe_z(rig: dict) -> float:
@@ -144,15 +176,39 @@ def test_pause_retracts_resume_redoes_the_sweep_and_abort_retracts(rig: dict) ->
     bus.call("scan", "pause", SimpleRequest(reason="test"), CommandReply, 5.0)
     wait_state(states, lambda s: s.status == "paused" and "retracted" in s.message, 20.0)
     assert rig["emulator"].stats()["force_R"][2] == 0.0
-    n = len(states)
-    bus.call("scan", "resume", SimpleRequest(), CommandReply, 5.0)
-    wait_state(states, lambda s: s.step == "sweep_left_lateral" and "sweep/seek" in s.message, 30.0, start=n)
+    resume_until(rig, seeking_again, 30.0)
     bus.call("scan", "abort", SimpleRequest(reason="operator test"), CommandReply, 5.0)
     thread.join(30.0)
     assert out and out[0]["status"] == "aborted" and "operator test" in out[0]["message"]
     time.sleep(0.3)
     assert rig["emulator"].stats()["force_R"][2] == 0.0
     assert rig["robot"][0].controller in ("sweep/idle", "sweep/retract", "hold")
+
+
+def test_a_resume_while_the_robot_does_not_command_pauses_again_until_a_reset(rig: dict) -> None:
+    """An FRI drop while the scan is paused: the resume does not send the redo to a robot that would
+    reject it (which ended the scan); the scan stays paused and says to reset, then goes on."""
+    bus, states, emulator = rig["bus"], rig["states"], rig["emulator"]
+    thread, out = scan_in_thread(rig["config"])
+    wait_state(states, lambda s: s.step == "sweep_left_lateral" and "sweep/sweep" in s.message, 40.0)
+    bus.call("scan", "pause", SimpleRequest(reason="test"), CommandReply, 5.0)
+    wait_state(states, lambda s: s.status == "paused" and "retracted" in s.message, 20.0)
+    emulator.set_faults(silence_s=0.4)
+    wait_state(states, lambda s: s.step == "robot" and s.status == "safety_held", 10.0)  # on the monitor
+    n = len(states)
+    bus.call("scan", "resume", SimpleRequest(), CommandReply, 5.0)
+    wait_state(states, asks_for_a_reset, 10.0, start=n)
+    time.sleep(0.5)
+    assert thread.is_alive() and not out
+    n = len(states)
+    reset_robot(rig)
+    assert resume_until(rig, seeking_again, 30.0) == 0
+    trips = [s.message for s in states[n:] if s.step == "robot"]
+    assert not trips, f"the reset's new FRI session was reported as a trip: {trips}"
+    bus.call("scan", "abort", SimpleRequest(reason="operator test"), CommandReply, 5.0)
+    thread.join(30.0)
+    assert out and out[0]["status"] == "aborted"
+    assert any("not commanding" in w for w in out[0]["warnings"]), out[0]["warnings"]
 
 
 def test_lost_fri_mid_sweep_ends_in_a_clear_error_with_the_robot_held(rig: dict, tmp_path: Path) -> None:
@@ -208,9 +264,7 @@ def test_the_demo_sweeps_again_after_an_fri_drop_once_reset_and_retracted(rig: d
     states, emulator = rig["states"], rig["emulator"]
     steps = [CalibrationCheck(), LoadModel(), EnsureCommanding("sweep_left_lateral"),
              ContactSweep("left_lateral")]
-    out: list[dict] = []
-    thread = threading.Thread(target=lambda: out.append(run_scan(rig["config"], steps=steps)), daemon=True)
-    thread.start()
+    thread, out = scan_in_thread(rig["config"], steps)
     wait_state(states, lambda s: s.step == "sweep_left_lateral" and "sweep/sweep" in s.message, 40.0)
     emulator.set_faults(monitor_loss=0.2, command_loss=0.2)
     dropped = wait_for(lambda: rig["robot"][0].session_state != 4, 10.0)
