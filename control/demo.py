@@ -344,6 +344,7 @@ class ContactSweep:
 
     def run(self, ctx) -> None:
         from spinemotion.control.protocol import ScanError
+        from spinemotion.control.steps import lift_off
 
         for attempt in range(1, self.MAX_ATTEMPTS + 1):
             try:
@@ -355,10 +356,7 @@ class ContactSweep:
                 ctx.warn(f"{self.name} interrupted by an FRI drop ({err.trip_reason or err}); reset, "
                          f"retract and sweep again (attempt {attempt + 1} of {self.MAX_ATTEMPTS})")
                 EnsureCommanding(f"{self.name} again").run(ctx)
-                reply = ctx.robot.retract(f"{self.name}: lift off before sweeping again")
-                if reply is None or not reply.done:
-                    why = reply.reason if reply is not None else "no reply"
-                    raise ScanError(f"{self.name}: the retract after the FRI drop failed ({why})") from err
+                lift_off(ctx, self.name)
         ctx.results[self.direction]["sweep"]["attempts"] = attempt
 
     def _sweep(self, ctx) -> None:

@@ -234,8 +234,7 @@ def _pause_motion(ctx: ScanContext, what: str, worker: threading.Thread) -> None
     # the robot lifted off rather than stopped where it was
     lifted = reply is not None and reply.accepted and reply.done and ctx.robot.commanding()
     message = (f"{what} retracted; it restarts on resume" if lifted else
-               f"{what} paused, not retracted ({reply.reason if reply is not None else 'no reply'}); "
-               "it restarts on resume")
+               f"{what} paused, not retracted ({reply_reason(reply)}); it restarts on resume")
     ctx.control.wait_while_paused(lambda: ctx.report.update(force=True, status="paused", message=message))
     while why := ctx.robot.why_not_commanding():
         lifted = False
@@ -246,11 +245,20 @@ def _pause_motion(ctx: ScanContext, what: str, worker: threading.Thread) -> None
         ctx.control.wait_while_paused(
             lambda m=message: ctx.report.update(force=True, status="paused", message=m))
     if not lifted:
-        reply = ctx.robot.retract(f"{what}: lift off before doing it again")
-        if reply is None or not (reply.accepted and reply.done):
-            raise ScanError(f"{what}: the retract before doing it again failed "
-                            f"({reply.reason if reply is not None else 'no reply'})")
+        lift_off(ctx, what)
     ctx.report.update(force=True, status="running", message="")
+
+
+def lift_off(ctx: ScanContext, what: str) -> None:
+    """robot/cmd/retract before `what` is done again, after a reset (the robot's own lift may be under
+    way: the retract waits for it); ScanError when the probe did not come up."""
+    reply = ctx.robot.retract(f"{what}: lift off before doing it again")
+    if reply is None or not (reply.accepted and reply.done):
+        raise ScanError(f"{what}: the retract before doing it again failed ({reply_reason(reply)})")
+
+
+def reply_reason(reply: CommandReply | None) -> str:
+    return reply.reason if reply is not None else "no reply"
 
 
 class Compound:
