@@ -7,9 +7,10 @@ model's levels, for vertebra labels); publishes `us/bone_mask` and, while tracki
 the reply's reason is the PLY path), `track_start`, `track_stop`.
 
 Frames are processed in a worker thread, in order, from a hand-over that holds the newest
-`FRAME_BACKLOG` (`spinemotion.handover.Latest`): a frame pushed out by newer ones before the worker
-took it is skipped and counted (`skipped_frames`), so a stall costs frames, never latency that stays,
-and a hiccup of one frame costs nothing. While a sweep records, the hand-over holds up to
+`perception.live_backlog_frames` (`spinemotion.handover.Latest`): a stall shorter than that costs no
+frame, only latency until the worker has caught up; a frame pushed out by newer ones before the worker
+took it is skipped and counted (`skipped_frames`), so a longer stall costs frames, never latency that
+stays. While a sweep records, the hand-over holds up to
 `SWEEP_BACKLOG` frames instead, and `sweep_stop` finishes the frames that arrived before it, then
 compounds: the cloud does not depend on how much CPU the node got. While tracking, the U-Net runs
 in a second thread on every `track_segment_every`-th frame and its mask replaces the carried one
@@ -48,10 +49,9 @@ from spinemotion.priority import apply_node_nice, lower_this_thread
 
 log = logging.getLogger(__name__)
 
-FRAME_BACKLOG = 2  # frames held for the worker: a one-frame hiccup loses none, overload adds <= 1 frame
-# While a sweep records, the hand-over keeps every frame instead, up to 900 (30 s at 30 Hz, ~60 MB of
-# 256x256 frames): a sweep's cloud needs them all and no deadline waits for them. Kept to the newest
-# two, a starved worker once compounded 34 of a sweep's ~500 frames.
+# While a sweep records, the hand-over keeps every frame instead of the live backlog, up to 900 (30 s at
+# 30 Hz, ~60 MB of 256x256 frames): a sweep's cloud needs them all and no deadline waits for them. Kept
+# to the newest two, a starved worker once compounded 34 of a sweep's ~500 frames.
 SWEEP_BACKLOG = 900
 SWEEP_DRAIN_S = 90.0  # `sweep_stop` waits this long for the sweep's frames still held (the demo: 120 s)
 SEGMENT_NICE_STEP = 5  # the background U-Net below the tracking worker (a stale mask is only moved)
@@ -135,7 +135,8 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     cv2.setNumThreads(config.perception.threads)  # DIS's pool would spin beside the graph's other nodes
     pipeline = PerceptionPipeline(config.perception, chain_from_config(config.calibration))
     pipeline.segment_in_background = True  # `_segment_tracked_frames` below
-    frames: Latest[tuple[int, UsFrame, int]] = Latest(FRAME_BACKLOG)  # (arrival number, frame, arrival ns)
+    # (arrival number, frame, arrival ns)
+    frames: Latest[tuple[int, UsFrame, int]] = Latest(config.perception.live_backlog_frames)
     order = FrameOrder()
     to_segment: Latest[tuple[np.ndarray, tuple[float, float], int]] = Latest()
     models: Latest[dict[str, np.ndarray]] = Latest()
@@ -174,7 +175,8 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
         bus.subscriber("us/frame", UsFrame, on_frame)
         bus.subscriber("robot/state", RobotState, on_state)
         bus.subscriber("fusion/vertebrae", VertebraPoses, on_vertebrae)
-        _serve_commands(bus, pipeline, lock, lambda: _drain(pipeline, flange), frames, order, counters)
+        _serve_commands(bus, pipeline, lock, lambda: _drain(pipeline, flange), frames,
+                        config.perception.live_backlog_frames, order, counters)
         threading.Thread(target=_segment_tracked_frames, name="perception-segment", daemon=True,
                          args=(pipeline, to_segment, lock, stop, counters, bus.rate_log)).start()
         node.status = "ok"
@@ -240,7 +242,7 @@ def _drain(pipeline: PerceptionPipeline, flange: deque) -> None:
 
 
 def _serve_commands(bus, pipeline: PerceptionPipeline, lock: threading.Lock, drain, frames: Latest,
-                    order: FrameOrder, counters: dict[str, int]) -> None:
+                    live_backlog: int, order: FrameOrder, counters: dict[str, int]) -> None:
     def reply(reason: str = "") -> CommandReply:
         return CommandReply(stamp_ns=time.time_ns(), accepted=True, done=True, reason=reason)
 
@@ -264,7 +266,7 @@ def _serve_commands(bus, pipeline: PerceptionPipeline, lock: threading.Lock, dra
         with lock:
             pipeline.close_sweep()
             order.sweep_end = None
-            frames.resize(FRAME_BACKLOG)
+            frames.resize(live_backlog)
             drain()  # the robot states up to now: the last frames' poses are interpolated
             try:
                 cloud, paths = pipeline.stop_sweep(req.reason or "sweep")

@@ -25,7 +25,7 @@ from spinemotion.msgs import (
     Vector3,
 )
 from spinemotion.perception.compounding import read_ply
-from spinemotion.perception.node import FRAME_BACKLOG, run
+from spinemotion.perception.node import run
 from spinemotion.perception.pipeline import PerceptionPipeline
 
 SPACING = (0.15e-3, 0.27e-3)
@@ -148,7 +148,7 @@ def test_masks_sweep_and_tracking_over_the_bus(node, tmp_path):
     assert bus.call("perception", "track_stop", SimpleRequest(), CommandReply).accepted
 
 
-def test_a_sweep_keeps_every_frame_a_slow_worker_gets_behind_on(node, tmp_path, monkeypatch):
+def test_a_sweep_keeps_every_frame_a_slow_worker_gets_behind_on(node, rig_config, tmp_path, monkeypatch):
     """A starved node once compounded 34 of a sweep's ~500 frames (it kept the newest two): while a
     sweep records every frame is held, and `sweep_stop` finishes those that arrived before it."""
     process = PerceptionPipeline.process
@@ -177,7 +177,7 @@ def test_a_sweep_keeps_every_frame_a_slow_worker_gets_behind_on(node, tmp_path, 
         "perception", "sweep_stop", SimpleRequest(reason="burst"), CommandReply, timeout_s=20)))
     stopping.start()
     time.sleep(0.2)
-    for i in range(60, 60 + FRAME_BACKLOG):  # after the stop, behind the held frames: not the sweep's
+    for i in range(60, 60 + rig_config.perception.live_backlog_frames):  # after the stop: not the sweep's
         send(i, pause_s=0.0)  # (more than the live hand-over holds would push out the oldest, counted)
     stopping.join(25)
     assert replies and replies[0].accepted, replies
@@ -186,3 +186,56 @@ def test_a_sweep_keeps_every_frame_a_slow_worker_gets_behind_on(node, tmp_path, 
     assert wait_until(lambda: health and health[-1].counters.get("sweep_frames") == 40, 5.0), health[-1:]
     counters = health[-1].counters
     assert counters["skipped_frames"] == 0 and counters["sweep_frames_unprocessed"] == 0, counters
+
+
+def test_a_stall_while_tracking_costs_latency_up_to_the_backlog_and_counted_frames_beyond(
+        node, rig_config, monkeypatch):
+    """The 2-core VM stalls the node for 0.1-0.25 s now and then; with 2 frames held, soak 24 lost 44.
+    The frames that arrive while the worker is held up, up to the backlog, are all tracked in order
+    once it goes on; beyond the backlog the oldest are skipped and counted, and tracking goes on."""
+    backlog = rig_config.perception.live_backlog_frames
+    process = PerceptionPipeline.process
+    gate, held = threading.Event(), threading.Event()
+    gate.set()
+
+    def stalling_process(self, *args, **kwargs):
+        if not gate.is_set():
+            held.set()
+            assert gate.wait(20)
+        return process(self, *args, **kwargs)
+
+    monkeypatch.setattr(PerceptionPipeline, "process", stalling_process)
+    bus = node
+    motions, health = [], []
+    bus.subscriber("perception/l1_motion", RegionMotion, lambda m: motions.append(m.frame_counter))
+    bus.subscriber("perception/health", NodeHealth, health.append)
+    send, _ = frame_sender(bus)
+
+    def stall_with(first: int, behind: int) -> list[int]:
+        """Holds the worker at frame `first`, sends `behind` more, lets it go: the frames tracked."""
+        start = len(motions)
+        gate.clear()
+        held.clear()
+        send(first, pause_s=0.0)
+        assert held.wait(5)
+        for i in range(first + 1, first + 1 + behind):
+            send(i, pause_s=0.005)  # 5 ms apart: the bus drops a burst that fills its queue (as it should)
+        assert wait_until(lambda: health and health[-1].counters["received_frames"] >= first + 1 + behind, 5)
+        gate.set()
+        last = first + behind
+        assert wait_until(lambda: motions and motions[-1] == last, 10), motions[start:]
+        return motions[start:]
+
+    assert bus.call("perception", "track_start", SimpleRequest(), CommandReply).accepted
+    for i in range(4):
+        send(i)
+    assert wait_until(lambda: motions and motions[-1] == 3), motions  # frame 0 starts the track
+    tracked = stall_with(4, behind=backlog)
+    assert tracked == list(range(4, 5 + backlog))  # every frame, in order
+    assert health[-1].counters["skipped_frames"] == 0
+
+    first = 5 + backlog
+    tracked = stall_with(first, behind=backlog + 3)  # 3 more than it holds: the 3 oldest are pushed out
+    assert tracked == [first, *range(first + 4, first + 4 + backlog)], tracked
+    assert wait_until(lambda: health[-1].counters["skipped_frames"] == 3, 5), health[-1].counters
+    assert bus.call("perception", "track_stop", SimpleRequest(), CommandReply).accepted
