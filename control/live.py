@@ -376,11 +376,11 @@ def live_figures(meter: LiveMeter, window: tuple[int, int] | None) -> dict:
         "fusion_received": _percentiles(_since_stamp_ms(poses, 3)),
         "poses_published": _percentiles(total_ms),
     }
-    gaps = np.diff(bends[:, 1]) if len(bends) > 1 else np.array([])
-    out["frames_not_tracked"] = int(np.sum(np.clip(gaps - 1, 0, None))) if len(gaps) else None
-    span_frames = int(bends[-1, 1] - bends[0, 1]) if len(gaps) else 0
+    untracked = untracked_frames(bends)
+    out["frames_not_tracked"] = int(untracked[:, 1].sum()) if len(bends) > 1 else None
+    span_frames = int(bends[-1, 1] - bends[0, 1]) if len(bends) > 1 else 0
     out["frames_not_tracked_fraction"] = (round(out["frames_not_tracked"] / max(1, span_frames), 4)
-                                          if len(gaps) else None)
+                                          if len(bends) > 1 else None)
     out["counters"] = {node: {k: _counter_delta(meter, node, k, window) for k in keys}
                        for node, keys in NODE_HEALTH_KEYS.items()}
     robot = out["counters"]["robot"]
@@ -389,7 +389,7 @@ def live_figures(meter: LiveMeter, window: tuple[int, int] | None) -> dict:
         out["fri_lost_fraction"] = round(robot["lost_packets"] / robot["replies"], 6)
     else:
         out["fri_late_fraction"] = out["fri_lost_fraction"] = None
-    out["per_minute"] = per_minute(poses, frames)
+    out["per_minute"] = per_minute(poses, frames, untracked)
     # the most the recorder's writer ever had waiting (a starved writer's queue is held memory), and
     # how often a drained backlog's heap was handed back
     recorder = [c for _, _, c in meter.health.get("recorder", []) if "max_queued_kb" in c]
@@ -398,8 +398,19 @@ def live_figures(meter: LiveMeter, window: tuple[int, int] | None) -> dict:
     return out
 
 
-def per_minute(poses: np.ndarray, frames: np.ndarray) -> list[dict]:
-    """Latency p99 and rates per minute of the run (by frame stamp).
+def untracked_frames(bends: np.ndarray) -> np.ndarray:
+    """(stamp ns, frames) of every gap in fusion/bend's frame counters: the frames between two bend
+    estimates that never became one, stamped with the frame after the gap."""
+    if len(bends) < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    missing = np.diff(bends[:, 1]) - 1
+    at = np.nonzero(missing > 0)[0]
+    return np.stack([bends[at + 1, 0], missing[at]], axis=1).astype(np.int64)
+
+
+def per_minute(poses: np.ndarray, frames: np.ndarray, untracked: np.ndarray | None = None) -> list[dict]:
+    """Latency p99, rates and (given `untracked_frames`) frames not tracked per minute (by frame stamp):
+    where in a long run the drops were.
 
     The last minute is partial: both rates count up to the last pose only (frames grabbed after it
     once gave a last minute of 541 frames/s)."""
@@ -417,6 +428,9 @@ def per_minute(poses: np.ndarray, frames: np.ndarray) -> list[dict]:
                      "us_frame_hz": round(len(f) / span, 2),
                      "latency_p50_ms": round(float(np.percentile(lat, 50)), 2) if len(lat) else None,
                      "latency_p99_ms": round(float(np.percentile(lat, 99)), 2) if len(lat) else None})
+        if untracked is not None:
+            in_minute = (untracked[:, 0] >= lo) & (untracked[:, 0] < hi)
+            rows[-1]["frames_not_tracked"] = int(untracked[in_minute, 1].sum())
     return rows
 
 

@@ -17,6 +17,7 @@ from spinemotion.control.live import (
     per_minute,
     proc_cpu_ns,
     proc_rss_bytes,
+    untracked_frames,
 )
 
 MS = 1_000_000
@@ -58,6 +59,7 @@ def test_figures_from_stamps_counters_and_gaps() -> None:
     assert out["counters"]["ft"] == {"ft_samples": 2400, "ft_missing": 0, "ft_timeouts": 3,
                                      "ft_reconnects": 0}
     assert out["per_minute"][0]["poses"] == 100
+    assert out["per_minute"][0]["frames_not_tracked"] == 2 * 99  # where the drops were, by minute
 
 
 def test_error_per_minute_follows_the_sampled_poses() -> None:
@@ -72,6 +74,22 @@ def test_error_per_minute_follows_the_sampled_poses() -> None:
               for s, e in ((0, 0.5), (20, 0.7), (40, 0.6), (61, 2.5), (100, 2.1))]
     add_error_per_minute(rows, trials)
     assert [r["error_median_mm"] for r in rows] == [0.6, 2.3, None]
+
+
+def test_frames_not_tracked_are_counted_in_the_minute_of_their_gap() -> None:
+    """Two minutes of bends at 30 Hz: 3 frames missing at 20 s, 1 at 60 s and 2 at 90 s."""
+    import numpy as np
+
+    t0 = 1_000_000 * 10**9
+    counters = np.setdiff1d(np.arange(0, 3600), [600, 601, 602, 1800, 2700, 2701])
+    bends = np.stack([t0 + counters * (10**9 // 30), counters], axis=1).astype(np.int64)
+    untracked = untracked_frames(bends)
+    assert untracked[:, 1].tolist() == [3, 1, 2]
+    assert untracked[0, 0] == bends[600, 0]  # stamped with the frame after the gap (603)
+    poses = np.stack([bends[:, 0], bends[:, 0] + 30 * MS, bends[:, 0] + 31 * MS], axis=1)
+    rows = per_minute(poses, poses[:, :2], untracked)
+    assert [r["frames_not_tracked"] for r in rows] == [3, 3]  # the frame after 1800 is in minute 1
+    assert untracked_frames(bends[:1]).shape == (0, 2)
 
 
 def test_the_last_partial_minute_counts_frames_only_up_to_the_last_pose() -> None:
