@@ -315,10 +315,24 @@ class ShareNeutralModel:
 FRI_TRIPS = ("fri_link", "fri_session")  # the robot node's trip kinds of a dropped FRI link
 
 
+# what a live-tracking hold ended by an FRI drop says next: its retract still running when the re-armed
+# attempt starts, or the robot not commanding yet
+FRI_AFTERMATH = ("a sweep is in progress", "commanding", "hold on the tracked vertebra ended")
+
+
 def interrupted_by_fri(err: SpinemotionError) -> bool:
     """Whether a failed robot step ended because the FRI link dropped out of commanding (not a force
     or workspace trip, which the unattended operator must not paper over)."""
     return str(getattr(err, "trip_reason", "")).startswith(FRI_TRIPS) or "FRI" in str(err)
+
+
+def hold_interrupted_by_fri(err: SpinemotionError) -> bool:
+    """`interrupted_by_fri`, or a live-tracking hold that ended in an FRI drop's aftermath; never with
+    another trip reported (a force trip ends the hold with "hold on the tracked vertebra ended" too)."""
+    trip = str(getattr(err, "trip_reason", "") or "")
+    if trip and not trip.startswith(FRI_TRIPS):
+        return False
+    return interrupted_by_fri(err) or any(sign in str(err) for sign in FRI_AFTERMATH)
 
 
 class ContactSweep:

@@ -38,7 +38,7 @@ NODE_HEALTH_KEYS = {  # node -> health counters the figures read
     "us": ("us_frames", "us_dropped"),
     # the emulator's own count: frames it rendered (30 Hz when it keeps up) against those the grabber got
     # tells a source that could not render from frames lost between the source and the grabber
-    "mock_us": ("rendered", "sent"),
+    "mock_us": ("rendered", "sent", "clock_skipped"),
     "perception": ("received_frames", "skipped_frames", "frames", "track_steps", "track_invalid",
                    "track_reanchors"),
     "fusion": ("motions", "skipped_motions", "bad_messages"),
@@ -157,15 +157,12 @@ def live_config(opts: LiveOptions, out: Path):
     return config
 
 
-# an FRI drop, and its aftermath (the interrupted attempt's sweep still running when the next starts)
-RETRY_SIGNS = ("commanding", "FRI", "fri_", "hold on the tracked vertebra ended", "a sweep is in progress")
-
-
 class RearmedLiveTracking:
     """control's LiveTracking for the measured time, re-armed when the FRI session drops out of commanding
     (on a starved 2-core PC the link can miss its 100 ms deadline; the robot then holds until an
     operator's reset, which the unattended operator gives, as in the demo). Each re-arm is a warning
-    and counted; a soak reports them rather than ending at the first."""
+    and counted; a soak reports them rather than ending at the first. Any other trip (force,
+    workspace) ends the run: the re-arm is for the 2-core PC's link, never for a hold that went wrong."""
 
     name, weight, direction = "live_tracking", 3.0, ""
     MAX_REARMS = 60  # a 30-minute soak on a loaded PC: each one is reported
@@ -174,7 +171,7 @@ class RearmedLiveTracking:
         self.rearms = 0
 
     def run(self, ctx) -> None:
-        from spinemotion.control.demo import EnsureCommanding
+        from spinemotion.control.demo import EnsureCommanding, hold_interrupted_by_fri
         from spinemotion.control.protocol import ScanError
         from spinemotion.control.steps import LiveTracking
 
@@ -187,9 +184,8 @@ class RearmedLiveTracking:
                 LiveTracking().run(ctx)
                 return
             except ScanError as err:
-                text = f"{err} {err.trip_reason}"
-                retry = any(k in text for k in RETRY_SIGNS)
-                if not retry or self.rearms >= self.MAX_REARMS or deadline - time.monotonic() < 5.0:
+                near_end = deadline - time.monotonic() < 5.0
+                if not hold_interrupted_by_fri(err) or self.rearms >= self.MAX_REARMS or near_end:
                     raise
                 self.rearms += 1
                 ctx.warn(f"live tracking interrupted ({err}); re-armed, tracking again ({self.rearms})")

@@ -294,6 +294,19 @@ def test_only_an_fri_drop_is_swept_again() -> None:
     assert not interrupted_by_fri(ScanError("perception/cmd/sweep_stop rejected: no sweep is being recorded"))
 
 
+def test_live_tracking_is_re_armed_after_an_fri_drop_and_never_after_a_force_trip() -> None:
+    from spinemotion.control.demo import hold_interrupted_by_fri
+    from spinemotion.control.protocol import ScanError
+
+    ended = "the hold on the tracked vertebra ended: the robot tripped"
+    assert hold_interrupted_by_fri(ScanError(ended, "fri_link: no monitoring message for 101 ms"))
+    assert hold_interrupted_by_fri(ScanError("robot/cmd/sweep rejected: a sweep is in progress"))
+    assert hold_interrupted_by_fri(ScanError("the robot is not commanding after 30 s (MONITORING_WAIT)"))
+    # the same hold's end with a force trip: re-arming it would hide the trip (a soak once re-armed any)
+    assert not hold_interrupted_by_fri(ScanError(ended, "contact_force: contact force 15.8 N above 15.0 N"))
+    assert not hold_interrupted_by_fri(ScanError("fusion/cmd/load rejected: no such registration"))
+
+
 @pytest.mark.parametrize("ending", ["trip", "silence"])
 def test_the_live_tracking_hold_ends_when_the_robot_trips_or_falls_silent(rig_config, tmp_path, ending):
     """The hold watches the robot: a trip on scan/state, or robot/state stopping (the robot node publishes
