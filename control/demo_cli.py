@@ -150,6 +150,8 @@ def register(groups) -> None:
         frames = {"source_rendered": live["counters"]["mock_us"]["rendered"],
                   "source_sent": live["counters"]["mock_us"]["sent"],
                   "grabber_delivered": live["counters"]["us"]["us_frames"],
+                  # frame periods the emulated machine skipped, too far behind its clock to render them
+                  "source_clock_skipped": live["counters"]["mock_us"]["clock_skipped"],
                   "window_s": live["window_s"]}
         result = {
             "minutes": minutes, "source": str(source), "base_config": live["base_config"],
@@ -177,6 +179,10 @@ def register(groups) -> None:
             "memory": bool(growth) and max(growth.values()) <= 20.0,
             "fri_late": late is not None and late <= 0.001,
             "no_frame_drops": all(v == 0 for v in drops.values()),
+            # the same without the grabber's judgement (MJPEG has no counter: it judges from arrival
+            # times and cannot tell a frame lost on the way from one a starved emulator never made)
+            "every_delivered_frame_tracked": all(drops[k] == 0 for k in (
+                "perception_skipped", "fusion_skipped_motions", "frames_not_tracked")),
         }
         result["load_average"] = {"before": [round(x, 2) for x in load_before],
                                   "after": [round(x, 2) for x in os.getloadavg()]}

@@ -159,6 +159,34 @@ def arrivals_judged(periods: list[float], rate_hz: float = 30.0) -> list[int]:
     return [detector.update(int(t * 1e9 / rate_hz), None) for t in periods]
 
 
+def test_an_emulator_that_fell_behind_counts_the_frames_its_clock_skipped(world):
+    """A starved host once held the B-mode render for longer than 5 frame periods: the emulator does
+    not burst the frames it owes but skips them, counted, and the MJPEG grabber counts as many lost
+    (the bench's drops on the mock rig tell a source that could not render from frames lost after it)."""
+
+    class StallingSource(PlaneSource):
+        renders = 0
+
+        def render(self, probe, phantom):
+            StallingSource.renders += 1
+            if StallingSource.renders == 20:
+                time.sleep(0.5)  # 15 frame periods
+            return super().render(probe, phantom)
+
+    screen = Screen((640, 480), ROI)
+    emulator = UsEmulator(world, StallingSource(RigTruth()), 30.0, screen).start()
+    mjpeg = MjpegServer(emulator).start()
+    try:
+        with OpenCvGrabber(mjpeg.url, SPACING, roi=ROI) as grabber:
+            read_frames(grabber, 40)
+    finally:
+        mjpeg.stop()
+        emulator.stop()
+    assert StallingSource.renders >= 40
+    assert 12 <= emulator.clock_skipped <= 16, emulator.clock_skipped
+    assert abs(grabber.counters.dropped - emulator.clock_skipped) <= 3, grabber.counters.dropped
+
+
 def test_drops_judged_from_arrival_times():
     # two frames never came: counted once the frames behind them arrive on the old schedule
     lost = arrivals_judged([0, 1, 2, 5, 6, 7, 8, 9, 10, 11, 12])

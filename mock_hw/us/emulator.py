@@ -133,6 +133,9 @@ class UsEmulator:
         self.rendered = 0
         self.sent = 0
         self.dropped = 0
+        # frame periods its clock skipped when it fell behind (a starved host): frames a real machine
+        # would have made, which the grabber of a stream without counters (MJPEG) rightly counts lost
+        self.clock_skipped = 0
         self._drop_pending = 0
         self._stall_until = 0.0
         self._corrupt_pending = 0
@@ -190,8 +193,10 @@ class UsEmulator:
                 self.hub.publish(frame)
                 self.sent += 1
             next_due += period
-            if next_due < time.monotonic() - 5 * period:  # far behind (busy machine): do not burst
-                next_due = time.monotonic()
+            behind = time.monotonic() - next_due
+            if behind > 5 * period:  # far behind (busy machine): do not burst, count what it skips
+                self.clock_skipped += int(behind / period)
+                next_due += int(behind / period) * period
             self._stop.wait(max(0.0, next_due - time.monotonic()))
 
     def _render(self) -> RenderedFrame:
