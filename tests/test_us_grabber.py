@@ -93,7 +93,7 @@ def test_mjpeg_drops_counted_from_arrival_gaps(machine):
     with OpenCvGrabber(mjpeg.url, SPACING, roi=ROI) as grabber:
         read_frames(grabber, 5)
         emulator.drop_next(6)
-        read_frames(grabber, 8)
+        read_frames(grabber, 75)  # judged once still owed 2 s later
     assert 4 <= grabber.counters.dropped <= 8  # judged from timing on a busy machine
 
 
@@ -178,22 +178,27 @@ def test_an_emulator_that_fell_behind_counts_the_frames_its_clock_skipped(world)
     mjpeg = MjpegServer(emulator).start()
     try:
         with OpenCvGrabber(mjpeg.url, SPACING, roi=ROI) as grabber:
-            read_frames(grabber, 40)
+            read_frames(grabber, 90)  # the stall at the 20th and the grabber's 2 s settle after it
     finally:
         mjpeg.stop()
         emulator.stop()
-    assert StallingSource.renders >= 40
+    assert StallingSource.renders >= 90
     assert 12 <= emulator.clock_skipped <= 16, emulator.clock_skipped
     assert abs(grabber.counters.dropped - emulator.clock_skipped) <= 3, grabber.counters.dropped
 
 
 def test_drops_judged_from_arrival_times():
-    # two frames never came: counted once the frames behind them arrive on the old schedule
-    lost = arrivals_judged([0, 1, 2, 5, 6, 7, 8, 9, 10, 11, 12])
-    assert sum(lost) == 2 and lost.index(2) > 3
+    # two frames never came: counted once the frames behind them arrive on the old schedule for 2 s
+    lost = arrivals_judged([0, 1, 2, *range(5, 80)])
+    assert sum(lost) == 2 and lost.index(2) > 60
+    assert sum(arrivals_judged([0, 1, 2, *range(4, 80)])) == 1  # one frame, after 2 s of erosion
     # late, then the frames behind it early (a descheduled sender or reader catching up): none lost
-    assert sum(arrivals_judged([0, 1, 2, 4.2, 4.3, 5.0, 6, 7, 8, 9, 10, 11, 12])) == 0
-    assert sum(arrivals_judged([0, 1, 2, 3.9, 4.0, 5, 6, 7, 8, 9, 10])) == 0
+    assert sum(arrivals_judged([0, 1, 2, 4.2, 4.3, 5.0, *range(6, 100)])) == 0
+    assert sum(arrivals_judged([0, 1, 2, 3.9, 4.0, *range(5, 100)])) == 0
+    # a sender 3 frames late for a whole second that then catches up: late, not lost (a starved
+    # emulator; a 5-frame settle counted it lost)
+    slow = [0, 1, 2, *(i + 3.0 for i in range(3, 33)), 35.1, 35.2, 35.3, *range(36, 120)]
+    assert sum(arrivals_judged(slow)) == 0
     # a long stall with frames lost is counted whole, and a source 0.3 % slow adds up to nothing
-    assert sum(arrivals_judged([0, 1, 2, *range(33, 60)])) == 30
+    assert sum(arrivals_judged([0, 1, 2, *range(33, 120)])) == 30
     assert sum(arrivals_judged([k * 1.003 for k in range(3000)])) == 0

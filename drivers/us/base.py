@@ -102,15 +102,19 @@ class DropDetector:
     Without a counter, a late frame looks like a lost one until the frames behind it arrive: when
     the sender or this reader was descheduled, they come early, back to back, and make up the gap.
     So the gaps are summed as periods behind the nominal schedule, early arrivals pay them back, and
-    only what is still owed `settle_frames` frames later is counted lost (on that frame). A small
-    allowance per frame keeps a source a fraction of a percent slower than nominal from adding up.
+    only what is still owed `settle_s` later is counted lost (on that frame). A small allowance per
+    frame keeps a source a fraction of a percent slower than nominal from adding up.
+
+    The settle is long because a starved sender can run late for a second or more and then catch
+    up: with 5 frames (0.17 s) the grabber judged 55 frames lost in a 30-minute soak whose stream was
+    at most 7 frames short of its clock; the same arrivals replayed with 2 s give 9.
     """
 
-    def __init__(self, expected_rate_hz: float, gap_factor: float = 1.5, settle_frames: int = 5,
+    def __init__(self, expected_rate_hz: float, gap_factor: float = 1.5, settle_s: float = 2.0,
                  drift_allowance: float = 0.005) -> None:
         self.period_ns = 1e9 / expected_rate_hz
         self.owed_threshold = gap_factor - 1.0
-        self.settle_frames = settle_frames
+        self.settle_frames = max(5, round(settle_s * expected_rate_hz))
         self.drift_allowance = drift_allowance
         self.reset()
 
