@@ -152,6 +152,8 @@ def register(groups) -> None:
                   "grabber_delivered": live["counters"]["us"]["us_frames"],
                   # frame periods the emulated machine skipped, too far behind its clock to render them
                   "source_clock_skipped": live["counters"]["mock_us"]["clock_skipped"],
+                  # frames it rendered that its video output skipped (its output thread held up too long)
+                  "source_output_skipped": live["counters"]["mock_us"]["client_skipped"],
                   "window_s": live["window_s"]}
         result = {
             "minutes": minutes, "source": str(source), "base_config": live["base_config"],

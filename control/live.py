@@ -38,7 +38,7 @@ NODE_HEALTH_KEYS = {  # node -> health counters the figures read
     "us": ("us_frames", "us_dropped"),
     # the emulator's own count: frames it rendered (30 Hz when it keeps up) against those the grabber got
     # tells a source that could not render from frames lost between the source and the grabber
-    "mock_us": ("rendered", "sent", "clock_skipped"),
+    "mock_us": ("rendered", "sent", "clock_skipped", "client_skipped"),
     "perception": ("received_frames", "skipped_frames", "frames", "track_steps", "track_invalid",
                    "track_reanchors"),
     "fusion": ("motions", "skipped_motions", "bad_messages"),

@@ -97,6 +97,7 @@ def test_short_soak_measures_memory_fri_drops_and_latency(demo, tmp_path: Path) 
     assert soak["fri"]["replies"] > 1000 and 0 <= soak["fri_late_fraction"] <= 1
     assert all(isinstance(v, int) for v in soak["drops"].values()), soak["drops"]
     assert isinstance(soak["frames"]["source_clock_skipped"], int), soak["frames"]  # the emulator's own
+    assert isinstance(soak["frames"]["source_output_skipped"], int), soak["frames"]
     assert set(soak["goals_met"]) == {"memory", "fri_late", "no_frame_drops", "every_delivered_frame_tracked"}
     assert all(isinstance(row["frames_not_tracked"], int) for row in soak["per_minute"]), soak["per_minute"]
     assert soak["tracking_hz"] > 1 and soak["per_minute"] and soak["per_minute"][0]["latency_p99_ms"] > 0

@@ -13,7 +13,15 @@ from spinemotion.drivers.us.igtl import IgtlGrabber, parse_igtl_url
 from spinemotion.drivers.us.opencv_capture import OpenCvGrabber
 from spinemotion.errors import ConfigError, DeviceTimeoutError, DeviceUnavailableError, ProtocolError
 from spinemotion.mock_hw.device_world import RigTruth, StaticWorld, resting_probe
-from spinemotion.mock_hw.us.emulator import Screen, UsEmulator, decode_stamp_strip, encode_stamp_strip
+from spinemotion.mock_hw.us.emulator import (
+    HUB_FRAMES,
+    FrameHub,
+    RenderedFrame,
+    Screen,
+    UsEmulator,
+    decode_stamp_strip,
+    encode_stamp_strip,
+)
 from spinemotion.mock_hw.us.image_source import PlaneSource
 from spinemotion.mock_hw.us.servers import IgtlServer, MjpegServer
 
@@ -185,6 +193,36 @@ def test_an_emulator_that_fell_behind_counts_the_frames_its_clock_skipped(world)
     assert StallingSource.renders >= 90
     assert 12 <= emulator.clock_skipped <= 16, emulator.clock_skipped
     assert abs(grabber.counters.dropped - emulator.clock_skipped) <= 3, grabber.counters.dropped
+
+
+def test_an_output_held_up_for_a_few_frames_still_sends_every_frame():
+    """The emulator's output threads take frames from a hub: with the newest frame only, a thread
+    the host held up for a few frames skipped them (~64 in a 30-minute soak) and the grabber counted
+    them lost. The hub holds HUB_FRAMES; beyond that the oldest are skipped and counted."""
+    hub = FrameHub()
+    image = np.zeros((2, 2), np.uint8)
+
+    def publish(numbers) -> None:
+        for n in numbers:
+            hub.publish(RenderedFrame(n, n, image, image, (1.0, 1.0)))
+
+    def drain(seq: int) -> list[int]:
+        numbers = []
+        while (frame := hub.next_after(seq, 0.0)) is not None:
+            numbers.append(frame.number)
+            seq = frame.seq
+        return numbers
+
+    publish([1])
+    first = hub.next_after(0, 0.0)  # a new client starts at the newest
+    assert first is not None and first.number == 1
+    publish(range(2, 2 + HUB_FRAMES))  # the client was held up for HUB_FRAMES frames: none lost
+    assert drain(first.seq) == list(range(2, 2 + HUB_FRAMES)) and hub.client_skipped == 0
+    publish([20, 21])  # frame numbers the emulator dropped on purpose (a fault) are not the hub's
+    assert drain(1 + HUB_FRAMES) == [20, 21] and hub.client_skipped == 0
+    last = hub.next_after(-1, 0.0).seq
+    publish(range(30, 33 + HUB_FRAMES))  # 3 more than it holds
+    assert drain(last) == list(range(33, 33 + HUB_FRAMES)) and hub.client_skipped == 3
 
 
 def test_drops_judged_from_arrival_times():

@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +25,7 @@ from spinemotion.mock_hw.us.image_source import ImageSource
 
 log = logging.getLogger(__name__)
 
+HUB_FRAMES = 8       # frames held for the output threads (0.27 s at 30 Hz)
 STRIP_BLOCK = 8      # px; JPEG's own block size, so the code survives compression
 STRIP_BITS = 32      # per row, two rows: 64 bits of stamp_ns
 
@@ -62,30 +64,46 @@ class RenderedFrame:
     image: np.ndarray          # the B-mode image (for OpenIGTLink)
     screen: np.ndarray         # the whole video output (for MJPEG)
     spacing: tuple[float, float]
+    seq: int = 0               # the hub's publication number (FrameHub.publish): frames it held, in order
 
 
 class FrameHub:
-    """Latest frame for every client thread; each waits for a number it has not sent yet."""
+    """The newest `HUB_FRAMES` frames for the client threads; each takes the next one (by `seq`) it
+    has not sent yet, so a client that a starved host held up for a few frames still sends every frame, in
+    order, as a video output does. Frames a client fell too far behind for are skipped, counted
+    (`client_skipped`); with the newest frame only, the soak's emulator lost ~64 frames this way
+    between rendering and the wire, which the grabber then counted as lost."""
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
-        self._frame: RenderedFrame | None = None
+        self._frames: deque[RenderedFrame] = deque(maxlen=HUB_FRAMES)
         self.generation = 0        # bumped by disconnect(): clients of older generations hang up
         self.closed = False
+        self.client_skipped = 0    # frames a client never sent: it fell more than HUB_FRAMES behind
+        self._published = 0
 
     def publish(self, frame: RenderedFrame) -> None:
         with self._cond:
-            self._frame = frame
+            self._published += 1
+            frame.seq = self._published
+            self._frames.append(frame)
             self._cond.notify_all()
 
-    def next_after(self, number: int, timeout_s: float) -> RenderedFrame | None:
+    def next_after(self, seq: int, timeout_s: float) -> RenderedFrame | None:
+        """The frame after the client's last `seq` (the oldest held newer than it), or the newest for a
+        client that has sent none yet (`seq` <= 0); None after `timeout_s` or once closed."""
         with self._cond:
             def ready() -> bool:
-                return self.closed or (self._frame is not None and self._frame.number > number)
+                return self.closed or (bool(self._frames) and self._frames[-1].seq > seq)
 
             self._cond.wait_for(ready, timeout=timeout_s)
-            frame = self._frame
-            return frame if frame is not None and frame.number > number and not self.closed else None
+            if self.closed or not self._frames or self._frames[-1].seq <= seq:
+                return None
+            if seq <= 0:
+                return self._frames[-1]
+            frame = next(f for f in self._frames if f.seq > seq)
+            self.client_skipped += frame.seq - seq - 1
+            return frame
 
     def disconnect(self) -> None:
         with self._cond:

@@ -68,7 +68,8 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
         if http_port is not None:
             servers.append(MjpegServer(emulator, http_port).start())
         counters.append(lambda: {"rendered": emulator.rendered, "sent": emulator.sent,
-                                 "dropped": emulator.dropped, "clock_skipped": emulator.clock_skipped})
+                                 "dropped": emulator.dropped, "clock_skipped": emulator.clock_skipped,
+                                 "client_skipped": emulator.hub.client_skipped})
         log.info("%s: US emulator at %.0f Hz: %s", name, emulator.rate_hz, ", ".join(s.url for s in servers))
         runtime.status = "ok"
         stop.wait()

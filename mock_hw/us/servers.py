@@ -89,7 +89,7 @@ class MjpegServer:
                     frame = hub.next_after(last, CLIENT_WAIT_S)
                     if frame is None:
                         continue
-                    last = frame.number
+                    last = frame.seq
                     data = cache.get(frame)
                     head = (f"--{BOUNDARY.decode()}\r\nContent-Type: image/jpeg\r\n"
                             f"Content-Length: {len(data)}\r\n"
@@ -187,7 +187,7 @@ class IgtlServer:
                 frame = hub.next_after(last, CLIENT_WAIT_S)
                 if frame is None:
                     continue
-                last = frame.number
+                last = frame.seq
                 data = self._pack(frame)
                 if self.emulator.take_corruption():
                     data = corrupt_crc(data)
