@@ -69,10 +69,10 @@ class RenderedFrame:
 
 class FrameHub:
     """The newest `HUB_FRAMES` frames for the client threads; each takes the next one (by `seq`) it
-    has not sent yet, so a client that a starved host held up for a few frames still sends every frame, in
-    order, as a video output does. Frames a client fell too far behind for are skipped, counted
-    (`client_skipped`); with the newest frame only, the soak's emulator lost ~64 frames this way
-    between rendering and the wire, which the grabber then counted as lost."""
+    has not sent yet, so a client that a starved host held up for a few frames still sends every
+    frame, in order, as a video output does. Frames a client fell too far behind for are skipped,
+    counted (`client_skipped`); with the newest frame only, the soak's emulator lost ~64 frames this
+    way between rendering and the wire, which the grabber then counted as lost."""
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
