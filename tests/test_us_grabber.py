@@ -167,10 +167,13 @@ def arrivals_judged(periods: list[float], rate_hz: float = 30.0) -> list[int]:
     return [detector.update(int(t * 1e9 / rate_hz), None) for t in periods]
 
 
-def test_an_emulator_that_fell_behind_counts_the_frames_its_clock_skipped(world):
-    """A starved host once held the B-mode render for longer than 5 frame periods: the emulator does
-    not burst the frames it owes but skips them, counted, and the MJPEG grabber counts as many lost
-    (the bench's drops on the mock rig tell a source that could not render from frames lost after it)."""
+@pytest.mark.parametrize("catch_up_s, skipped", [(1.0, (0, 0)), (0.2, (12, 16))])
+def test_an_emulator_held_up_renders_what_it_owes_or_counts_what_its_clock_skipped(
+        world, catch_up_s, skipped):
+    """A starved host once held the B-mode render for 15 frame periods. Within `catch_up_s` the
+    emulator renders the frames it owes back to back and the grabber loses none; beyond it, it skips
+    them, counted, and the MJPEG grabber counts as many lost (the bench's drops on the mock rig tell a
+    source that could not render from frames lost after it)."""
 
     class StallingSource(PlaneSource):
         renders = 0
@@ -182,7 +185,7 @@ def test_an_emulator_that_fell_behind_counts_the_frames_its_clock_skipped(world)
             return super().render(probe, phantom)
 
     screen = Screen((640, 480), ROI)
-    emulator = UsEmulator(world, StallingSource(RigTruth()), 30.0, screen).start()
+    emulator = UsEmulator(world, StallingSource(RigTruth()), 30.0, screen, catch_up_s=catch_up_s).start()
     mjpeg = MjpegServer(emulator).start()
     try:
         with OpenCvGrabber(mjpeg.url, SPACING, roi=ROI) as grabber:
@@ -191,7 +194,7 @@ def test_an_emulator_that_fell_behind_counts_the_frames_its_clock_skipped(world)
         mjpeg.stop()
         emulator.stop()
     assert StallingSource.renders >= 90
-    assert 12 <= emulator.clock_skipped <= 16, emulator.clock_skipped
+    assert skipped[0] <= emulator.clock_skipped <= skipped[1], emulator.clock_skipped
     assert abs(grabber.counters.dropped - emulator.clock_skipped) <= 3, grabber.counters.dropped
 
 

@@ -26,6 +26,7 @@ from spinemotion.mock_hw.us.image_source import ImageSource
 log = logging.getLogger(__name__)
 
 HUB_FRAMES = 8       # frames held for the output threads (0.27 s at 30 Hz)
+CATCH_UP_S = 1.0     # a render this far behind its clock renders what it owes back to back
 STRIP_BLOCK = 8      # px; JPEG's own block size, so the code survives compression
 STRIP_BITS = 32      # per row, two rows: 64 bits of stamp_ns
 
@@ -140,7 +141,7 @@ class UsEmulator:
 
     def __init__(self, world: WorldView, source: ImageSource, rate_hz: float = 30.0,
                  screen: Screen | None = None, faults: UsFaults | None = None,
-                 stamp_strip: bool = False) -> None:
+                 stamp_strip: bool = False, catch_up_s: float = CATCH_UP_S) -> None:
         self.world = world
         self.source = source
         self.rate_hz = rate_hz
@@ -151,8 +152,11 @@ class UsEmulator:
         self.rendered = 0
         self.sent = 0
         self.dropped = 0
-        # frame periods its clock skipped when it fell behind (a starved host): frames a real machine
-        # would have made, which the grabber of a stream without counters (MJPEG) rightly counts lost
+        # A real machine's frame clock runs on its own hardware; this one shares a host that may starve
+        # it. Up to `catch_up_s` behind, it renders the frames it owes back to back (they leave late,
+        # in a burst the grabber and perception must absorb); further behind, it skips them, counted:
+        # frames a real machine would have made, which an MJPEG grabber rightly counts lost
+        self.catch_up_s = catch_up_s
         self.clock_skipped = 0
         self._drop_pending = 0
         self._stall_until = 0.0
@@ -212,7 +216,7 @@ class UsEmulator:
                 self.sent += 1
             next_due += period
             behind = time.monotonic() - next_due
-            if behind > 5 * period:  # far behind (busy machine): do not burst, count what it skips
+            if behind > self.catch_up_s:  # too far behind to catch up: skip what it owes, counted
                 self.clock_skipped += int(behind / period)
                 next_due += int(behind / period) * period
             self._stop.wait(max(0.0, next_due - time.monotonic()))

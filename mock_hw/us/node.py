@@ -3,7 +3,9 @@ http URL on loopback) and OpenIGTLink on `igtl_port` (default 18944, or the port
 
 Frames come from the B-mode simulator when `mock_hw.bmode` is there (`source: bmode`, the default),
 else from the plane stand-in (`source: plane`). The screen is `screen_size` (default 640x480) with
-the image at `us.roi` when a ROI is configured. Fault parameters: UsFaults fields in the node's args.
+the image at `us.roi` when a ROI is configured. Fault parameters: UsFaults fields in the node's args;
+`catch_up_s` (default 1 s) is how far behind its frame clock a starved host may leave the render before
+it skips frames rather than render the ones it owes back to back.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from urllib.parse import urlparse
 
 from spinemotion.config import RigConfig
 from spinemotion.mock_hw.device_world import BusWorld, RigTruth, image_frame_in_flange, truth_for
-from spinemotion.mock_hw.us.emulator import Screen, UsEmulator, UsFaults
+from spinemotion.mock_hw.us.emulator import CATCH_UP_S, Screen, UsEmulator, UsFaults
 from spinemotion.mock_hw.us.image_source import ImageSource, PlaneSource
 from spinemotion.mock_hw.us.servers import IgtlServer, MjpegServer
 
@@ -63,7 +65,8 @@ def run(config: RigConfig, name: str, stop: threading.Event) -> None:
     with NodeRuntime(config, name, lambda: counters[0]() if counters else {}) as runtime:
         rate = float(args.get("rate_hz", config.us.expected_rate_hz))
         emulator = UsEmulator(BusWorld(runtime.bus), source, rate, screen, faults,
-                              stamp_strip=bool(args.get("stamp_strip", False))).start()
+                              stamp_strip=bool(args.get("stamp_strip", False)),
+                              catch_up_s=float(args.get("catch_up_s", CATCH_UP_S))).start()
         servers = [IgtlServer(emulator, igtl_port).start()]
         if http_port is not None:
             servers.append(MjpegServer(emulator, http_port).start())
