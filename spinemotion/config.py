@@ -210,9 +210,10 @@ class PerceptionConfig(Section):
     track_level: str = "L1"                    # the vertebra the probe holds during live tracking
     track_segment_every: int = Field(3, ge=1)  # live tracking: U-Net every k-th frame, flow moves the mask
     # live tracking: frames held for the worker. A stall of fewer frame periods loses no frame (the 2-core
-    # VM stalls the node for 0.1-0.25 s now and then: a hold of 2 lost 44 frames in a 30-minute soak); a
-    # worker slower than the frames for good runs at most this many behind and skips the oldest, counted
-    live_backlog_frames: int = Field(8, ge=1, le=90)
+    # VM stalls the node for 0.1-0.26 s now and then: a hold of 2 lost 44 frames in a 30-minute soak, a
+    # hold of 8 one frame at a 262 ms stall); a worker slower than the frames for good runs at most this
+    # many behind (15: 0.5 s at 30 Hz) and skips the oldest, counted
+    live_backlog_frames: int = Field(15, ge=1, le=90)
     voxel_size: float = Field(0.5e-3, gt=0)    # m, compounded volume
     compounding: Literal["mean", "max"] = "max"
     fill_holes: bool = True
