@@ -240,6 +240,11 @@ def test_drops_judged_from_arrival_times():
     # emulator; a 5-frame settle counted it lost)
     slow = [0, 1, 2, *(i + 3.0 for i in range(3, 33)), 35.1, 35.2, 35.3, *range(36, 120)]
     assert sum(arrivals_judged(slow)) == 0
-    # a long stall with frames lost is counted whole, and a source 0.3 % slow adds up to nothing
+    # a sender that falls 20 frames behind within half a second and takes 3 s to catch up (soak 28's
+    # starved emulator): late, not lost; a deficit held 2 s counted 13
+    behind = [*range(10), *(10 + 1.67 * k for k in range(30)), *(60.1 + 0.78 * k for k in range(90)),
+              *range(130, 300)]
+    assert sum(arrivals_judged(behind)) == 0
+    # a long stall with frames lost is counted whole, and a source 0.25 % slow adds up to nothing
     assert sum(arrivals_judged([0, 1, 2, *range(33, 120)])) == 30
-    assert sum(arrivals_judged([k * 1.003 for k in range(3000)])) == 0
+    assert sum(arrivals_judged([k * 1.0025 for k in range(3000)])) == 0

@@ -102,19 +102,23 @@ class DropDetector:
     Without a counter, a late frame looks like a lost one until the frames behind it arrive: when
     the sender or this reader was descheduled, they come early, back to back, and make up the gap.
     So the gaps are summed as periods behind the nominal schedule, early arrivals pay them back, and
-    only what is still owed `settle_s` later is counted lost (on that frame). A small allowance per
-    frame keeps a source a fraction of a percent slower than nominal from adding up.
+    only a deficit that has held steady (within `band_periods`) for `settle_s` is counted lost (on
+    that frame): a lost frame leaves the stream on its cadence a period short for good, a late one
+    leaves it falling behind or catching up. A small allowance per frame keeps a source up to 0.3 %
+    slower than nominal from adding up (set `us.expected_rate_hz` to the source's true rate).
 
-    The settle is long because a starved sender can run late for a second or more and then catch
-    up: with 5 frames (0.17 s) the grabber judged 55 frames lost in a 30-minute soak whose stream was
-    at most 7 frames short of its clock; the same arrivals replayed with 2 s give 9.
+    The stream must be steady, not just late, for the settle: a starved sender can run most of a
+    second late and take seconds to catch up. In soak 28 (30 min, no frame lost: the source's clock
+    and the grabber's count agree) a deficit held for 2 s counted 28 frames lost; a steady one, none.
+    On soaks 25 and 26, whose streams were 6 and 153 frames short, it counts 6 and 145.
     """
 
     def __init__(self, expected_rate_hz: float, gap_factor: float = 1.5, settle_s: float = 2.0,
-                 drift_allowance: float = 0.005) -> None:
+                 band_periods: float = 1.0, drift_allowance: float = 0.003) -> None:
         self.period_ns = 1e9 / expected_rate_hz
         self.owed_threshold = gap_factor - 1.0
         self.settle_frames = max(5, round(settle_s * expected_rate_hz))
+        self.band_periods = band_periods
         self.drift_allowance = drift_allowance
         self.reset()
 
@@ -123,6 +127,7 @@ class DropDetector:
         self._last_stamp_ns: int | None = None
         self._owed = 0.0       # periods behind the nominal schedule, not yet judged
         self._owed_for = 0     # frames since `_owed` rose above the threshold
+        self._recent_owed: deque[float] = deque(maxlen=self.settle_frames)
 
     def update(self, stamp_ns: int, device_number: int | None) -> int:
         lost = 0
@@ -135,14 +140,17 @@ class DropDetector:
 
     def _judge(self, gap_periods: float) -> int:
         self._owed = max(0.0, self._owed + gap_periods - 1.0 - self.drift_allowance)
+        self._recent_owed.append(self._owed)
         if self._owed <= self.owed_threshold:
             self._owed_for = 0
             return 0
         self._owed_for += 1
-        if self._owed_for <= self.settle_frames:
+        steady = max(self._recent_owed) - min(self._recent_owed) <= self.band_periods
+        if self._owed_for <= self.settle_frames or not steady:
             return 0
         lost = round(self._owed)
         self._owed, self._owed_for = self._owed - lost, 0
+        self._recent_owed.clear()
         return lost
 
 
