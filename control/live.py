@@ -334,11 +334,18 @@ def _in(rows: list[tuple], window: tuple[int, int] | None) -> np.ndarray:
 
 
 def _counter_delta(meter: LiveMeter, node: str, key: str, window: tuple[int, int] | None) -> int | None:
-    samples = [(t, c[key]) for t, _, c in meter.health.get(node, []) if key in c]
-    if window is not None:
-        inside = [s for s in samples if window[0] <= s[0] <= window[1] + int(1.5e9)]
-        samples = inside or samples
-    return int(samples[-1][1] - samples[0][1]) if len(samples) >= 2 else None
+    """A health counter's growth over the window, read between its samples at the window's ends.
+
+    Each node publishes its health once a second at its own phase, so the first and last samples in
+    the window are up to a second off its ends, differently for each node: the emulated US machine's
+    frames sent and the grabber's frames delivered differed by 41 in soak 29, none lost."""
+    samples = np.array([(t, c[key]) for t, _, c in meter.health.get(node, []) if key in c], dtype=float)
+    if len(samples) < 2:
+        return None
+    if window is None:
+        return int(samples[-1, 1] - samples[0, 1])
+    start, end = np.interp(window, samples[:, 0], samples[:, 1])  # ends beyond the samples: clamped
+    return round(float(end - start))
 
 
 def live_figures(meter: LiveMeter, window: tuple[int, int] | None) -> dict:

@@ -62,6 +62,20 @@ def test_figures_from_stamps_counters_and_gaps() -> None:
     assert out["per_minute"][0]["frames_not_tracked"] == 2 * 99  # where the drops were, by minute
 
 
+def test_counters_of_two_nodes_are_read_at_the_same_window_ends() -> None:
+    """The emulated US machine and the grabber count the same 30 Hz frames but publish their health
+    at different phases of their seconds: read at the window's ends, they agree to a frame (their
+    first and last samples inside the window are 27 frames apart)."""
+    meter, t0 = LiveMeter(), 1_000_000 * 10**9
+    for k in range(12):
+        for node, key, phase_s in (("mock_us", "sent", 0.0), ("us", "us_frames", 0.9)):
+            t = t0 + int((k + phase_s) * 1e9)
+            meter.health.setdefault(node, []).append((t, 0, {key: round((t - t0) * 30e-9)}))
+    out = live_figures(meter, (t0 + int(1.5e9), t0 + int(10.5e9)))
+    assert out["counters"]["mock_us"]["sent"] == 270
+    assert abs(out["counters"]["us"]["us_frames"] - 270) <= 1
+
+
 def test_error_per_minute_follows_the_sampled_poses() -> None:
     """Three minutes of poses, sampled poses drifting 0.5 -> 2.5 mm; the third minute has none."""
     import numpy as np
